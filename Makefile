@@ -1,0 +1,34 @@
+# Quick start: `make demo` and `make test` each set up .venv and install what they need.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+DEMO := demo-output
+
+.PHONY: demo test bench clean system-deps
+
+$(VENV)/.installed: pyproject.toml
+	@sh scripts/ensure-system-deps.sh
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	@touch $@
+
+system-deps:
+	@sh scripts/ensure-system-deps.sh
+
+test: $(VENV)/.installed
+	@sh scripts/ensure-system-deps.sh
+	$(PY) -m pytest -q
+
+demo: $(VENV)/.installed
+	@sh scripts/ensure-system-deps.sh
+	@mkdir -p $(DEMO)
+	$(VENV)/bin/pointface synth $(DEMO)/scan.png --seed 7
+	$(VENV)/bin/pointface fit $(DEMO)/scan.png --json $(DEMO)/fit.json --mesh $(DEMO)/fit.ply --plot $(DEMO)/fit.png
+	@echo "demo: wrote $(DEMO)/scan.png, fit.json, fit.ply and the residual plot fit.png"
+
+bench: $(VENV)/.installed
+	$(PY) benchmarks/fit_methods.py
+
+clean:
+	rm -rf $(VENV) $(DEMO) .pytest_cache
