@@ -1,0 +1,272 @@
+"""Depth maps: loading every input format, checks, the depth band, the face region and ROI crops.
+
+Depth is kept in millimetres as float64 with 0 meaning "no data" (the Kinect's own convention).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from .camera import KINECT_V1, Intrinsics, backproject
+from .errors import InputError
+
+MIN_VALID_PIXELS = 100
+# Float depth whose valid values all lie below this is taken to be in metres (a face at 20 mm is
+# not a Kinect scan; a face at 20 m is not either).
+METRES_IF_BELOW = 20.0
+FACE_RADIUS_MM = 90.0   # ter Haar and Veltkamp used 100 mm; a little less keeps it inside the model crop
+FACE_DEPTH_MM = 60.0    # and no further behind the nose tip than the model crop (100 mm, 70 mm) reaches
+
+
+@dataclass(frozen=True)
+class DepthMap:
+    """A depth image in mm (H, W) float64, 0 = missing, with the intrinsics of exactly these pixels.
+
+    `offset` is the (column, row) of pixel (0, 0) in the original scan, for plots and reports.
+    """
+
+    depth_mm: np.ndarray
+    intrinsics: Intrinsics
+    source: str = "<array>"
+    offset: tuple[int, int] = (0, 0)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.depth_mm.shape
+
+    @property
+    def valid(self) -> np.ndarray:
+        return self.depth_mm > 0
+
+    def points(self) -> np.ndarray:
+        """Camera-frame points (n, 3) mm of the valid pixels, row-major order."""
+        v, u = np.nonzero(self.valid)
+        return backproject(self.intrinsics, u, v, self.depth_mm[v, u])
+
+    def crop(self, x: int, y: int, w: int, h: int) -> "DepthMap":
+        """The sub-image of columns x..x+w and rows y..y+h; the principal point moves with it."""
+        return DepthMap(self.depth_mm[y:y + h, x:x + w].copy(), self.intrinsics.shifted(x, y, w, h),
+                        self.source, (self.offset[0] + x, self.offset[1] + y))
+
+    def with_depth(self, depth_mm: np.ndarray) -> "DepthMap":
+        return replace(self, depth_mm=depth_mm)
+
+
+def check_depth_map(array, *, source: str = "<array>", intrinsics: Intrinsics | None = None
+                    ) -> np.ndarray:
+    """Validate a raw depth array and return it as float64 mm (0 = missing).
+
+    Accepts (H, W) unsigned 16-bit mm or float in metres or mm (detected from the values).
+    Refuses colour/8-bit images, NaN, negative depth, a size that contradicts the intrinsics and
+    maps with fewer than MIN_VALID_PIXELS valid pixels.
+    """
+    a = np.asarray(array)
+    if a.ndim == 3 and a.shape[2] in (1,):
+        a = a[:, :, 0]
+    if a.ndim != 2:
+        raise InputError(f"{source}: shape {a.shape}, expected a single-channel depth map (H, W)")
+    if a.dtype == np.uint8 or a.dtype == bool:
+        raise InputError(f"{source}: 8-bit image, expected 16-bit depth in mm (or float metres)")
+    if not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):
+        raise InputError(f"{source}: dtype {a.dtype} is not a numeric depth map")
+    depth = a.astype(np.float64)
+    if np.isnan(depth).any():
+        raise InputError(f"{source}: contains NaN depth; store missing pixels as 0")
+    if np.isinf(depth).any():
+        raise InputError(f"{source}: contains infinite depth; store missing pixels as 0")
+    if (depth < 0).any():
+        raise InputError(f"{source}: contains negative depth (min {depth.min():g})")
+    if intrinsics is not None and intrinsics.width and intrinsics.height:
+        if depth.shape != (intrinsics.height, intrinsics.width):
+            raise InputError(f"{source}: shape {depth.shape} does not match the intrinsics' "
+                             f"{intrinsics.width}x{intrinsics.height} pixels (pass --intrinsics)")
+    valid = depth > 0
+    if valid.sum() < MIN_VALID_PIXELS:
+        raise InputError(f"{source}: only {int(valid.sum())} pixels have depth "
+                         f"(at least {MIN_VALID_PIXELS} needed)")
+    if np.issubdtype(a.dtype, np.floating) and depth[valid].max() < METRES_IF_BELOW:
+        depth *= 1000.0
+    return depth
+
+
+def load_depth(path, intrinsics: Intrinsics = KINECT_V1) -> DepthMap:
+    """Read a 16-bit PNG (mm, 0 = none), a .npy array or a .mat file holding one 2-D matrix."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: file not found")
+    if path.is_dir():
+        raise InputError(f"{path}: is a directory, expected a depth map file")
+    suffix = path.suffix.lower()
+    if suffix == ".npy":
+        raw = _read_npy(path)
+    elif suffix == ".mat":
+        raw = _read_mat(path)
+    else:
+        raw = _read_image(path)
+    depth = check_depth_map(raw, source=str(path), intrinsics=intrinsics)
+    if intrinsics.width is None or intrinsics.height is None:
+        intrinsics = replace(intrinsics, width=depth.shape[1], height=depth.shape[0])
+    return DepthMap(depth, intrinsics, str(path))
+
+
+def _read_image(path: Path) -> np.ndarray:
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as img:
+            mode = img.mode
+            if mode in ("L", "P", "1", "LA"):
+                raise InputError(f"{path}: 8-bit image (mode {mode}), expected 16-bit depth in mm")
+            if mode in ("RGB", "RGBA", "CMYK", "YCbCr"):
+                raise InputError(f"{path}: colour image (mode {mode}), "
+                                 "expected a single-channel 16-bit depth map in mm")
+            return np.array(img)
+    except (UnidentifiedImageError, OSError, SyntaxError) as exc:
+        raise InputError(f"{path}: not a readable image ({exc.__class__.__name__})") from None
+
+
+def _read_npy(path: Path) -> np.ndarray:
+    try:
+        return np.load(path, allow_pickle=False)
+    except (ValueError, OSError) as exc:
+        raise InputError(f"{path}: not a readable .npy array ({exc})") from None
+
+
+def _read_mat(path: Path) -> np.ndarray:
+    import scipy.io
+
+    try:
+        data = scipy.io.loadmat(path)
+    except Exception as exc:  # scipy raises several unrelated types for a bad file
+        raise InputError(f"{path}: not a readable MATLAB file ({exc.__class__.__name__})") from None
+    matrices = {k: v for k, v in data.items() if not k.startswith("__")
+                and isinstance(v, np.ndarray) and v.ndim == 2 and min(v.shape) > 1
+                and v.dtype.kind in "uif"}
+    if len(matrices) != 1:
+        raise InputError(f"{path}: expected one 2-D depth matrix, found {len(matrices)} "
+                         f"({', '.join(sorted(matrices)) or 'none'})")
+    return next(iter(matrices.values()))
+
+
+def depth_band(depth: DepthMap, near_mm: float, far_mm: float) -> DepthMap:
+    """Keep depths in [near_mm, far_mm] (the thesis kept 700-800 mm); the rest becomes 0."""
+    if not near_mm < far_mm:
+        raise InputError(f"depth band: near ({near_mm:g} mm) must be below far ({far_mm:g} mm)")
+    d = depth.depth_mm
+    kept = np.where((d >= near_mm) & (d <= far_mm), d, 0.0)
+    if (kept > 0).sum() < MIN_VALID_PIXELS:
+        valid = d[d > 0]
+        raise InputError(f"{depth.source}: nothing inside the depth band {near_mm:g}-{far_mm:g} mm "
+                         f"(the scan spans {valid.min():.0f}-{valid.max():.0f} mm; "
+                         "set --near/--far or --band auto)")
+    return depth.with_depth(kept)
+
+
+def auto_band(depth: DepthMap, thickness_mm: float = 170.0) -> tuple[float, float]:
+    """A band starting just in front of the nearest sizeable surface (robust to flying pixels)."""
+    valid = depth.depth_mm[depth.valid]
+    nearest = float(np.percentile(valid, 0.5))
+    return nearest - 20.0, nearest - 20.0 + thickness_mm
+
+
+def median_filtered(depth: DepthMap, size: int = 3) -> DepthMap:
+    """Median filter over valid pixels only; holes stay holes."""
+    from scipy.ndimage import median_filter
+
+    d = depth.depth_mm
+    filled = np.where(d > 0, d, np.nan)
+    smoothed = median_filter(np.nan_to_num(filled, nan=0.0), size=size)
+    return depth.with_depth(np.where(d > 0, smoothed, 0.0))
+
+
+def crop_roi(depth: DepthMap, roi: tuple[int, int, int, int]) -> DepthMap:
+    """MATLAB imcrop-like (x, y, w, h) crop in pixels; refuses a rectangle outside the image."""
+    x, y, w, h = (int(r) for r in roi)
+    height, width = depth.shape
+    if w <= 0 or h <= 0 or x < 0 or y < 0 or x + w > width or y + h > height:
+        raise InputError(f"{depth.source}: ROI x={x},y={y},w={w},h={h} lies outside the "
+                         f"{width}x{height} image")
+    out = depth.crop(x, y, w, h)
+    if out.valid.sum() < MIN_VALID_PIXELS:
+        raise InputError(f"{depth.source}: ROI x={x},y={y},w={w},h={h} holds almost no depth")
+    return out
+
+
+def nose_tip_pixel(depth: DepthMap) -> tuple[int, int]:
+    """(u, v) of the nose tip: the nearest point of the largest connected blob (the head)."""
+    from scipy.ndimage import label, median_filter
+
+    valid = depth.valid
+    labels, n = label(valid)
+    if n == 0:
+        raise InputError(f"{depth.source}: no depth left to find a face in")
+    sizes = np.bincount(labels.ravel())
+    sizes[0] = 0
+    blob = labels == int(np.argmax(sizes))
+    # A median filter keeps single flying pixels from being taken for the nose.
+    smooth = median_filter(np.where(blob, depth.depth_mm, 1e9), size=5)
+    smooth[~blob] = np.inf
+    v, u = np.unravel_index(int(np.argmin(smooth)), smooth.shape)
+    return int(u), int(v)
+
+
+def face_region(depth: DepthMap, radius_mm: float = FACE_RADIUS_MM, margin_px: int = 4,
+                depth_mm: float = FACE_DEPTH_MM) -> DepthMap:
+    """The pixels within radius_mm of the nose tip and at most depth_mm behind it, cropped to
+    their bounding box (the same rule as the model's crop, so that both cover the same face)."""
+    u0, v0 = nose_tip_pixel(depth)
+    k = depth.intrinsics
+    tip = backproject(k, np.array([u0]), np.array([v0]), np.array([depth.depth_mm[v0, u0]]))[0]
+    vv, uu = np.nonzero(depth.valid)
+    pts = backproject(k, uu, vv, depth.depth_mm[vv, uu])
+    inside = (np.linalg.norm(pts - tip, axis=1) <= radius_mm) & (pts[:, 2] - tip[2] <= depth_mm)
+    if inside.sum() < MIN_VALID_PIXELS:
+        raise InputError(f"{depth.source}: too few pixels around the nose tip for a face")
+    mask = np.zeros(depth.shape, bool)
+    mask[vv[inside], uu[inside]] = True
+    rows, cols = np.nonzero(mask)
+    h, w = depth.shape
+    x0, x1 = max(cols.min() - margin_px, 0), min(cols.max() + margin_px + 1, w)
+    y0, y1 = max(rows.min() - margin_px, 0), min(rows.max() + margin_px + 1, h)
+    masked = depth.with_depth(np.where(mask, depth.depth_mm, 0.0))
+    return masked.crop(x0, y0, x1 - x0, y1 - y0)
+
+
+@dataclass(frozen=True)
+class Preprocessing:
+    """How a scan is prepared: the depth band (None = automatic), an ROI or the automatic face
+    region, and an optional median filter (size in pixels, 0 = off)."""
+
+    near_mm: float | None = 700.0
+    far_mm: float | None = 800.0
+    roi: tuple[int, int, int, int] | None = None
+    face_radius_mm: float = FACE_RADIUS_MM
+    median_px: int = 0
+
+
+def preprocess(depth: DepthMap, options: Preprocessing = Preprocessing()) -> DepthMap:
+    """Band crop, then ROI (as given) or the automatic face region, then the optional filter."""
+    if options.near_mm is None or options.far_mm is None:
+        near, far = auto_band(depth)
+        near = options.near_mm if options.near_mm is not None else near
+        far = options.far_mm if options.far_mm is not None else far
+    else:
+        near, far = options.near_mm, options.far_mm
+    out = depth_band(depth, near, far)
+    if options.roi is not None:
+        out = crop_roi(out, options.roi)
+    else:
+        out = face_region(out, options.face_radius_mm)
+    if options.median_px and options.median_px > 1:
+        out = median_filtered(out, options.median_px)
+    return out
+
+
+def band_range_mm(options: Preprocessing, depth: DepthMap) -> float:
+    """The depth range used to normalise the relative error (thesis eq. 5.1 used 255 grey levels)."""
+    if options.near_mm is not None and options.far_mm is not None:
+        return float(options.far_mm - options.near_mm)
+    valid = depth.depth_mm[depth.valid]
+    return float(max(valid.max() - valid.min(), 1.0))

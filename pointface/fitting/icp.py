@@ -1,0 +1,46 @@
+"""Coarse alignment of the cropped mean face to the scan: nose-tip guess, then Open3D ICP."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..camera import backproject
+from ..depth import nose_tip_pixel
+from ..pose import MODEL_TO_CAMERA, Pose
+from .problem import FitProblem
+
+# Point-to-plane ICP from coarse to fine correspondence distances (mm).
+ICP_DISTANCES_MM = (30.0, 15.0, 8.0)
+ICP_ITERATIONS = 30
+
+
+def initial_guess(problem: FitProblem) -> Pose:
+    """Identity rotation (the face looking at the camera), the model's nose tip on the scan's."""
+    u, v = nose_tip_pixel(problem.scan)
+    tip = backproject(problem.scan.intrinsics, np.array([u]), np.array([v]),
+                      np.array([problem.scan.depth_mm[v, u]]))[0]
+    model_tip = MODEL_TO_CAMERA @ problem.model.mean[problem.model.nose_tip]
+    return Pose((0.0, 0.0, 0.0), tuple(tip - model_tip), 1.0)
+
+
+def coarse_align(problem: FitProblem, start: Pose | None = None) -> tuple[Pose, dict]:
+    """Rigid point-to-plane ICP of the mean face's crop onto the scan's point cloud."""
+    import open3d as o3d
+
+    start = start or initial_guess(problem)
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(problem.scan.points()))
+    target.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
+    target.orient_normals_towards_camera_location(np.zeros(3))
+    # Source points in the camera's axes (B applied), so ICP's rigid transform is R and t.
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(problem.mean @ MODEL_TO_CAMERA.T))
+    transform = np.eye(4)
+    transform[:3, :3] = start.rotation
+    transform[:3, 3] = start.translation_mm
+    result = None
+    for distance in ICP_DISTANCES_MM:
+        result = o3d.pipelines.registration.registration_icp(
+            source, target, distance, transform,
+            o3d.pipelines.registration.TransformationEstimationPointToPlane(),
+            o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=ICP_ITERATIONS))
+        transform = np.asarray(result.transformation)
+    pose = Pose.from_rotation(transform[:3, :3], transform[:3, 3], 1.0)
+    return pose, {"icp_fitness": float(result.fitness), "icp_inlier_rmse_mm": float(result.inlier_rmse)}

@@ -1,0 +1,118 @@
+"""The fitting problem: a prepared scan and model crop, and the thesis's error of a candidate.
+
+Thesis chapter 5: the model instance is rendered as a depth map in the scan's camera and compared
+pixel by pixel with the scan: the sum of absolute differences (Delta_abs), the relative error per
+pixel (delta_r, eq. 5.1 with the depth band's range in place of 255 grey levels) and the RMSE.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..camera import backproject
+from ..depth import DepthMap
+from ..errors import InputError
+from ..models import MorphableModel
+from ..pose import Pose
+from ..render import DepthRenderer
+from .result import FitOptions
+
+
+class FitProblem:
+    """Scan pixels, the model's fixed crop (thesis 4.6) and the renderer, built once per fit."""
+
+    def __init__(self, scan: DepthMap, model: MorphableModel, options: FitOptions, range_mm: float):
+        self.scan = scan
+        self.model = model
+        self.options = options
+        self.range_mm = float(range_mm)
+        crop = np.flatnonzero(model.regions["crop"])
+        self.crop = crop
+        keep = np.isin(model.triangles, crop).all(axis=1)
+        remap = -np.ones(model.n_vertices, dtype=np.int64)
+        remap[crop] = np.arange(len(crop))
+        self.triangles = remap[model.triangles[keep]].astype(np.int32)
+        self.components = min(int(options.components), model.n_components)
+        self.n_expressions = model.n_expressions if options.expression else 0
+        self.mean = model.mean[crop]
+        self.shape_block = model.component_block(self.components, crop) * model.sigma[:self.components]
+        self.expression_block = None
+        if self.n_expressions:
+            eb = model.expression_basis.reshape(model.n_vertices, 3, -1)[crop]
+            self.expression_block = eb * model.expression_sigma
+        v, u = np.nonzero(scan.valid)
+        self.u, self.v = u, v
+        self.scan_depth = scan.depth_mm[v, u]
+        self.renderer = DepthRenderer(scan.intrinsics, u, v)
+        self.landmark_index, self.landmark_targets = self._landmarks(options.landmarks_px)
+
+    def _landmarks(self, landmarks_px):
+        if not landmarks_px:
+            return np.zeros(0, int), np.zeros((0, 3))
+        index, targets = [], []
+        ox, oy = self.scan.offset
+        crop_pos = {int(c): i for i, c in enumerate(self.crop)}
+        for name, (u, v) in landmarks_px.items():
+            if name not in self.model.landmarks:
+                raise InputError(f"reference point {name!r}: this model has no such landmark "
+                                 f"(it has {', '.join(sorted(self.model.landmarks))})")
+            vertex = int(self.model.landmarks[name])
+            if vertex not in crop_pos:
+                continue  # outside the fitted crop: it cannot be matched
+            cu, cv = int(round(u - ox)), int(round(v - oy))
+            h, w = self.scan.shape
+            window = self.scan.depth_mm[max(cv - 2, 0):cv + 3, max(cu - 2, 0):cu + 3]
+            window = window[window > 0]
+            if not (0 <= cu < w and 0 <= cv < h) or window.size == 0:
+                raise InputError(f"reference point {name!r} at ({u:g}, {v:g}) has no depth in the "
+                                 "face region")
+            index.append(crop_pos[vertex])
+            targets.append(backproject(self.scan.intrinsics, np.array([u - ox]), np.array([v - oy]),
+                                       np.array([np.median(window)]))[0])
+        return np.asarray(index, int), np.asarray(targets).reshape(-1, 3)
+
+    def shape(self, alpha, expression=None) -> np.ndarray:
+        """Crop vertices (m, 3), model frame, mm."""
+        y = self.mean + self.shape_block[..., :len(alpha)] @ np.asarray(alpha, float)
+        if expression is not None and len(expression) and self.expression_block is not None:
+            y = y + self.expression_block @ np.asarray(expression, float)
+        return y
+
+    def posed(self, pose: Pose, alpha, expression=None) -> np.ndarray:
+        return pose.apply(self.shape(alpha, expression))
+
+    def render(self, pose: Pose, alpha, expression=None) -> np.ndarray:
+        """Model depth (NaN = no hit) at each valid scan pixel."""
+        return self.renderer.render(self.posed(pose, alpha, expression), self.triangles)
+
+    def metrics(self, pose: Pose, alpha, expression=None) -> dict:
+        """The thesis's errors of one candidate over the valid scan pixels."""
+        model_depth = self.render(pose, alpha, expression)
+        return self.metrics_from_depth(model_depth, self.posed(pose, alpha, expression))
+
+    def metrics_from_depth(self, model_depth: np.ndarray, posed_crop: np.ndarray) -> dict:
+        cap = self.options.miss_penalty_mm
+        hit = np.isfinite(model_depth)
+        diff = np.abs(self.scan_depth - np.where(hit, model_depth, 0.0))
+        per_pixel = np.where(hit, np.minimum(diff, cap), cap)
+        n = len(per_pixel)
+        abs_error = float(per_pixel.sum())
+        mean_abs = abs_error / n
+        out = {
+            "abs_error": abs_error,
+            "relative_error_percent": 100.0 * mean_abs / self.range_mm,
+            "mean_abs_mm": mean_abs,
+            "rmse_mm": float(np.sqrt(np.mean(diff[hit] ** 2))) if hit.any() else float("nan"),
+            "coverage": float(hit.mean()),
+            "pixels": int(n),
+            "range_mm": self.range_mm,
+        }
+        if len(self.landmark_index):
+            d = np.linalg.norm(posed_crop[self.landmark_index] - self.landmark_targets, axis=1)
+            out["landmark_error_mm"] = float(d.mean())
+        return out
+
+    def objective(self, pose: Pose, alpha, expression=None) -> float:
+        """What the search methods minimise: mean capped |depth difference| in mm, plus the
+        weighted reference-point distance (thesis eq. 7.2)."""
+        m = self.metrics(pose, alpha, expression)
+        return m["mean_abs_mm"] + self.options.landmark_weight * m.get("landmark_error_mm", 0.0)

@@ -1,0 +1,87 @@
+"""What a fit returns: a frozen FitResult with a JSON form, and the options that produced it."""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+
+from ..pose import Pose
+
+METHODS = ("gauss-newton", "crs2", "isres", "mlsl", "anneal")
+SEARCH_METHODS = METHODS[1:]
+DEFAULT_METHOD = "gauss-newton"
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """Every choice a fit makes, with the thesis's defaults.
+
+    method : one of METHODS
+    components : how many shape components to fit (the first N, in the model's order)
+    expression : also fit the model's expression coefficients (kept out of identity)
+    evaluations_per_phase : budget of each search phase (the thesis's best split: 4 x 250)
+    phases : the search schedule, "pose" / "shape" phases in order
+    bound_sigma : shape coefficients are searched within +-bound_sigma
+    miss_penalty_mm : cost of a scan pixel the model does not cover; also caps each pixel's error
+    landmarks_px : optional reference points {name: (u, v)} in the original scan's pixels
+    landmark_weight : weight of the mean reference-point distance (mm) against the mean pixel
+        error (mm), thesis eq. 7.2
+    prior_weight : Tikhonov weight on the coefficients (Gauss-Newton), in units of the sensor noise
+    seed : makes the search methods repeatable
+    """
+
+    method: str = DEFAULT_METHOD
+    components: int = 10
+    expression: bool = False
+    evaluations_per_phase: int = 250
+    phases: tuple = ("pose", "shape", "pose", "shape")
+    bound_sigma: float = 3.0
+    miss_penalty_mm: float = 25.0
+    landmarks_px: dict | None = None
+    landmark_weight: float = 1.0
+    prior_weight: float = 1.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """A fitted model instance: identity (shape) and expression coefficients in sigmas, the pose,
+    the thesis's error metrics on the scan, and how long it took."""
+
+    shape_coefficients: tuple
+    expression_coefficients: tuple
+    pose: Pose
+    metrics: dict
+    initial_metrics: dict
+    method: str
+    model_name: str
+    model_path: str
+    model_fingerprint: str
+    timings: dict
+    convergence: dict = field(default_factory=dict)
+    scan: str = ""
+
+    def to_dict(self) -> dict:
+        return {
+            "scan": self.scan,
+            "shape_coefficients": list(self.shape_coefficients),
+            "expression_coefficients": list(self.expression_coefficients),
+            "pose": self.pose.to_dict(),
+            "metrics": self.metrics,
+            "initial_metrics": self.initial_metrics,
+            "method": self.method,
+            "model": {"name": self.model_name, "path": self.model_path,
+                      "fingerprint": self.model_fingerprint},
+            "timings": self.timings,
+            "convergence": self.convergence,
+        }
+
+    def to_json(self, **kwargs) -> str:
+        return json.dumps(self.to_dict(), indent=kwargs.pop("indent", 2), **kwargs)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FitResult":
+        return cls(tuple(d["shape_coefficients"]), tuple(d.get("expression_coefficients", ())),
+                   Pose.from_dict(d["pose"]), d["metrics"], d.get("initial_metrics", {}),
+                   d["method"], d["model"].get("name", ""), d["model"]["path"],
+                   d["model"]["fingerprint"], d["timings"], d.get("convergence", {}),
+                   d.get("scan", ""))

@@ -1,0 +1,80 @@
+"""Morphable models behind one type, with one small loader module per file layout."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ModelError
+from .base import MorphableModel, with_default_regions
+
+__all__ = ["MorphableModel", "load_model", "default_model", "DEFAULT_MODEL"]
+
+DEFAULT_MODEL = "default"
+
+
+def load_model(path=None) -> MorphableModel:
+    """Load a model by path: a BFM 2009 `.mat`, a statismo `.h5` (BFM 2017/2019), an ICT-FaceKit
+    `FaceXModel/` folder, or None / "default" for the embedded procedural model."""
+    if path is None or str(path) == DEFAULT_MODEL:
+        return default_model()
+    path = Path(path)
+    if not path.exists():
+        raise ModelError(f"{path}: model file not found")
+    if path.is_dir():
+        from . import ict
+        model = ict.load(path)
+    elif path.suffix.lower() == ".mat":
+        from . import bfm2009
+        model = bfm2009.load(path)
+    elif path.suffix.lower() in (".h5", ".hdf5"):
+        from . import statismo
+        model = statismo.load(path)
+    else:
+        raise ModelError(f"{path}: unknown model layout (expected .mat, .h5 or an ICT folder)")
+    return with_default_regions(model)
+
+
+def default_model() -> MorphableModel:
+    """The embedded procedural model, built once and cached in the user's cache directory."""
+    from . import procedural
+
+    cache = _cache_dir() / f"default-model-v{procedural.GENERATOR_VERSION}.npz"
+    if cache.exists():
+        try:
+            return _from_npz(cache)
+        except (OSError, KeyError, ValueError):
+            pass  # a damaged cache is rebuilt below
+    model = with_default_regions(procedural.build())
+    _to_npz(model, cache)
+    return model
+
+
+def _cache_dir() -> Path:
+    import os
+    import platformdirs
+
+    return Path(os.environ.get("POINTFACE_CACHE") or platformdirs.user_cache_dir("pointface"))
+
+
+def _to_npz(model: MorphableModel, path: Path) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, mean=model.mean, basis=model.basis, sigma=model.sigma,
+                 triangles=model.triangles, landmark_names=np.array(list(model.landmarks)),
+                 landmark_index=np.array(list(model.landmarks.values())),
+                 region_names=np.array(list(model.regions)),
+                 regions=np.stack(list(model.regions.values())))
+        tmp.replace(path)  # atomic: a concurrent reader never sees half a file
+    except OSError:
+        pass  # no writable cache: the model is simply rebuilt next time
+
+
+def _from_npz(path: Path) -> MorphableModel:
+    with np.load(path) as z:
+        landmarks = dict(zip(z["landmark_names"].tolist(), z["landmark_index"].tolist()))
+        regions = dict(zip(z["region_names"].tolist(), z["regions"]))
+        return MorphableModel(name="pointface procedural default", mean=z["mean"],
+                              basis=z["basis"], sigma=z["sigma"], triangles=z["triangles"],
+                              landmarks=landmarks, regions=regions, source="embedded")

@@ -1,0 +1,134 @@
+"""The one morphable-model type every loader returns."""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# The thesis's crop (section 4.6), made model-independent: vertices further than this from the
+# nose tip, or further behind it along the face's viewing axis, are ears, neck and back of head.
+CROP_RADIUS_MM = 100.0
+CROP_DEPTH_MM = 70.0
+INNER_FACE_RADIUS_MM = 75.0
+
+
+@dataclass(frozen=True, eq=False)
+class MorphableModel:
+    """A linear 3-D shape model: shape = mean + basis @ (alpha * sigma).
+
+    mean : (n, 3) float64, model frame (y up, face toward +z), mm
+    basis : (3n, k) float64, orthonormal columns, x,y,z interleaved per vertex
+    sigma : (k,) float64, standard deviation of each component in mm
+    triangles : (t, 3) int32, 0-based
+    landmarks : name -> vertex index ("nose_tip", "eye_outer_right", ...)
+    regions : name -> (n,) bool mask ("crop" and "inner_face" at least; see `with_default_regions`)
+    expression_basis : (3n, e) float64 or None; expression coefficients are kept out of identity
+    expression_sigma : (e,) float64 or None
+    """
+
+    name: str
+    mean: np.ndarray
+    basis: np.ndarray
+    sigma: np.ndarray
+    triangles: np.ndarray
+    landmarks: dict = field(default_factory=dict)
+    regions: dict = field(default_factory=dict)
+    expression_basis: np.ndarray | None = None
+    expression_sigma: np.ndarray | None = None
+    expression_names: tuple = ()
+    expression_kind: str = "pca"  # "pca" (Gaussian, +-3 sigma) or "blendshape" (weights 0..1)
+    source: str = "<memory>"
+
+    @property
+    def n_vertices(self) -> int:
+        return self.mean.shape[0]
+
+    @property
+    def n_components(self) -> int:
+        return self.basis.shape[1]
+
+    @property
+    def n_expressions(self) -> int:
+        return 0 if self.expression_basis is None else self.expression_basis.shape[1]
+
+    @property
+    def fingerprint(self) -> str:
+        """A short hash of the geometry (mean, basis, sigma, triangles): same model, same print."""
+        h = hashlib.sha256()
+        for a in (self.mean, self.basis, self.sigma, self.triangles):
+            h.update(np.ascontiguousarray(a, dtype=np.float32 if a.dtype.kind == "f" else np.int64)
+                     .tobytes())
+        return h.hexdigest()[:16]
+
+    def instance(self, alpha=None, expression=None, vertices=None) -> np.ndarray:
+        """Vertices (n, 3) mm of the face with shape coefficients alpha (in sigmas, the first
+        len(alpha) components) and optional expression coefficients; `vertices` selects a subset."""
+        idx = slice(None) if vertices is None else np.asarray(vertices)
+        out = self.mean[idx].copy()
+        if alpha is not None and len(alpha):
+            a = np.asarray(alpha, dtype=np.float64)
+            out += self.component_block(len(a), idx) @ (a * self.sigma[:len(a)])
+        if expression is not None and len(expression) and self.expression_basis is not None:
+            e = np.asarray(expression, dtype=np.float64)
+            eb = self.expression_basis.reshape(self.n_vertices, 3, -1)[idx][..., :len(e)]
+            out += eb @ (e * self.expression_sigma[:len(e)])
+        return out
+
+    def component_block(self, k: int, vertices=slice(None)) -> np.ndarray:
+        """The first k basis columns for the selected vertices as (m, 3, k)."""
+        return self.basis.reshape(self.n_vertices, 3, -1)[vertices][..., :k]
+
+    @property
+    def nose_tip(self) -> int:
+        if "nose_tip" in self.landmarks:
+            return int(self.landmarks["nose_tip"])
+        return int(np.argmax(self.mean[:, 2]))
+
+    def summary(self) -> dict:
+        return {
+            "name": self.name, "source": self.source, "fingerprint": self.fingerprint,
+            "vertices": self.n_vertices, "triangles": int(len(self.triangles)),
+            "shape_components": self.n_components,
+            "sigma_mm_first": [round(float(s), 3) for s in self.sigma[:5]],
+            "expression_components": self.n_expressions,
+            "expression_names": list(self.expression_names),
+            "landmarks": {k: int(v) for k, v in self.landmarks.items()},
+            "regions": {k: int(np.count_nonzero(v)) for k, v in self.regions.items()},
+            "extent_mm": [round(float(x), 1) for x in np.ptp(self.mean, axis=0)],
+        }
+
+
+def crop_by_depth(mean: np.ndarray, nose_tip: int, radius_mm: float = CROP_RADIUS_MM,
+                  depth_mm: float = CROP_DEPTH_MM) -> np.ndarray:
+    """The fixed vertex set of thesis 4.6, chosen once from the mean face: near the nose tip and
+    not too far behind it (ears, neck and the back of the head fall outside)."""
+    tip = mean[nose_tip]
+    near = np.linalg.norm(mean - tip, axis=1) <= radius_mm
+    in_front = (tip[2] - mean[:, 2]) <= depth_mm
+    return near & in_front
+
+
+def with_default_regions(model: MorphableModel) -> MorphableModel:
+    """Add the "crop" and "inner_face" regions where the loader did not define them."""
+    regions = dict(model.regions)
+    tip = model.nose_tip
+    if "crop" not in regions:
+        base = regions.get("face", np.ones(model.n_vertices, bool))
+        regions["crop"] = base & crop_by_depth(model.mean, tip)
+    if "inner_face" not in regions:
+        regions["inner_face"] = regions["crop"] & crop_by_depth(model.mean, tip,
+                                                                INNER_FACE_RADIUS_MM, 60.0)
+    return MorphableModel(**{**model.__dict__, "regions": regions})
+
+
+def orthonormalise(basis: np.ndarray, sigma: np.ndarray, source: str) -> tuple[np.ndarray, np.ndarray]:
+    """Columns of unit length; a scaled basis (statismo 0.8) has its scale moved into sigma."""
+    norms = np.linalg.norm(basis, axis=0)
+    if np.any(norms == 0):
+        from ..errors import ModelError
+        raise ModelError(f"{source}: basis has an all-zero component")
+    if np.allclose(norms, 1.0, atol=1e-3):
+        return basis, sigma
+    # statismo 0.8 stored U * sqrt(variance): the variances themselves stay the sigmas.
+    return basis / norms, sigma

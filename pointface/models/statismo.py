@@ -1,0 +1,84 @@
+"""Basel Face Model 2017/2019 and other statismo HDF5 files (`/shape/model/...`, mm, variances)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ModelError
+from .base import MorphableModel, orthonormalise
+
+# Names in BFM 2017's landmark metadata that we map onto our own landmark names.
+LANDMARK_NAMES = {"center.nose.tip": "nose_tip", "right.eye.corner_outer": "eye_outer_right",
+                  "left.eye.corner_outer": "eye_outer_left", "right.eye.corner_inner": "eye_inner_right",
+                  "left.eye.corner_inner": "eye_inner_left", "right.lips.corner": "mouth_right",
+                  "left.lips.corner": "mouth_left"}
+
+
+def load(path: Path) -> MorphableModel:
+    import h5py
+
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise ModelError(f"{path}: not a readable HDF5 file ({exc})") from None
+    with f:
+        if "shape/model/mean" not in f:
+            raise ModelError(f"{path}: not a statismo model (no /shape/model/mean)")
+        try:
+            mean, basis, sigma = _pca(f, "shape", path)
+            cells = np.asarray(f["shape/representer/cells"])
+        except KeyError as exc:
+            raise ModelError(f"{path}: statismo layout incomplete ({exc})") from None
+        n = mean.size // 3
+        triangles = cells.T if cells.shape[0] == 3 else cells
+        if triangles.max() >= n:
+            raise ModelError(f"{path}: triangle indices beyond the {n} vertices")
+        expression_basis = expression_sigma = None
+        if "expression/model/mean" in f:
+            e_mean, expression_basis, expression_sigma = _pca(f, "expression", path)
+            if e_mean.size != mean.size:
+                raise ModelError(f"{path}: expression model has {e_mean.size // 3} vertices, "
+                                 f"shape has {n}")
+            # statismo's expression mean is an offset added to the shape mean.
+            mean = mean + e_mean
+        mean = mean.reshape(n, 3)
+        landmarks = _landmarks(f, mean)
+    names = tuple(f"expression{i:02d}" for i in range(0 if expression_basis is None
+                                                       else expression_basis.shape[1]))
+    return MorphableModel(name=f"statismo {path.name}", mean=mean, basis=basis, sigma=sigma,
+                          triangles=triangles.astype(np.int32), landmarks=landmarks,
+                          expression_basis=expression_basis, expression_sigma=expression_sigma,
+                          expression_names=names, source=str(path))
+
+
+def _pca(f, group: str, path: Path):
+    mean = np.asarray(f[f"{group}/model/mean"], dtype=np.float64).ravel()
+    basis = np.asarray(f[f"{group}/model/pcaBasis"], dtype=np.float64)
+    variance = np.asarray(f[f"{group}/model/pcaVariance"], dtype=np.float64).ravel()
+    if basis.shape != (mean.size, variance.size) or mean.size % 3:
+        raise ModelError(f"{path}: /{group} sizes disagree: mean {mean.shape}, pcaBasis "
+                         f"{basis.shape}, pcaVariance {variance.shape}")
+    if (variance < 0).any():
+        raise ModelError(f"{path}: /{group}/model/pcaVariance has negative variances")
+    basis, sigma = orthonormalise(basis, np.sqrt(variance), str(path))
+    return mean, basis, sigma
+
+
+def _landmarks(f, mean: np.ndarray) -> dict:
+    """Named 3-D positions in /metadata/landmarks/json, snapped to the nearest vertex."""
+    if "metadata/landmarks/json" not in f:
+        return {}
+    raw = np.asarray(f["metadata/landmarks/json"]).ravel()[0]
+    try:
+        items = json.loads(raw.decode() if isinstance(raw, bytes) else str(raw))
+    except ValueError:
+        return {}
+    out = {}
+    for item in items if isinstance(items, list) else []:
+        name = LANDMARK_NAMES.get(item.get("id", ""), None)
+        coords = item.get("coordinates")
+        if name and coords is not None and len(coords) == 3:
+            out[name] = int(np.argmin(np.linalg.norm(mean - np.asarray(coords, float), axis=1)))
+    return out
