@@ -1,0 +1,43 @@
+"""Helpers shared by the benchmark scripts: machine description and BENCHMARKS.md sections."""
+from __future__ import annotations
+
+import datetime
+import os
+import platform
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared"
+
+
+def machine() -> str:
+    cpu = "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    mem = ""
+    try:
+        kb = int(re.search(r"MemTotal:\s+(\d+)", Path("/proc/meminfo").read_text()).group(1))
+        mem = f", {kb / 1024 ** 2:.0f} GiB"
+    except (OSError, AttributeError):
+        pass
+    return (f"{os.cpu_count()} cores ({cpu}){mem}, {platform.system()} {platform.release()}, "
+            f"Python {platform.python_version()}; {datetime.date.today().isoformat()}")
+
+
+def write_section(name: str, text: str) -> None:
+    """Replace (or append) the section between <!-- name --> markers in BENCHMARKS.md."""
+    path = ROOT / "BENCHMARKS.md"
+    body = path.read_text() if path.exists() else "# Benchmarks\n\nMeasured by the scripts in `benchmarks/`; each section says the machine and the date.\n"
+    start, end = f"<!-- {name} -->", f"<!-- /{name} -->"
+    block = f"{start}\n{text.rstrip()}\n{end}"
+    if start in body and end in body:
+        body = body[:body.index(start)] + block + body[body.index(end) + len(end):]
+    else:
+        body = body.rstrip() + "\n\n" + block + "\n"
+    path.write_text(body)

@@ -1,0 +1,75 @@
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from pointface.cli import cli
+
+from conftest import write_png
+
+
+@pytest.fixture()
+def runner():
+    return CliRunner()
+
+
+def test_help_reads_like_a_manual(runner):
+    result = runner.invoke(cli, ["--help"])
+    assert result.exit_code == 0
+    for command in ("fit", "synth", "model", "enrol", "identify", "gallery", "evaluate"):
+        assert command in result.output
+    fit_help = runner.invoke(cli, ["fit", "--help"]).output
+    assert "Examples:" in fit_help and "--method" in fit_help
+
+
+def test_synth_then_fit_writes_everything(runner, tmp_path):
+    scan = tmp_path / "scan.png"
+    assert runner.invoke(cli, ["synth", str(scan), "--seed", "7"]).exit_code == 0
+    truth = json.loads((tmp_path / "scan.truth.json").read_text())
+    out = runner.invoke(cli, ["fit", str(scan), "--json", str(tmp_path / "fit.json"),
+                              "--mesh", str(tmp_path / "fit.ply"), "--plot", str(tmp_path / "fit.png")])
+    assert out.exit_code == 0, out.output
+    assert "delta_r" in out.output
+    data = json.loads((tmp_path / "fit.json").read_text())
+    assert set(data["pose"]) == {"rotation_deg", "translation_mm", "scale"}
+    assert {"abs_error", "relative_error_percent", "rmse_mm"} <= set(data["metrics"])
+    assert {"path", "fingerprint"} <= set(data["model"]) and data["model"]["fingerprint"] == truth["model"]["fingerprint"]
+    assert {"fit_s", "total_s"} <= set(data["timings"])
+    assert np.allclose(data["pose"]["rotation_deg"], truth["pose"]["rotation_deg"], atol=3)
+    assert (tmp_path / "fit.ply").read_bytes().startswith(b"ply")
+    assert (tmp_path / "fit.png").read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda p: None, "file not found"),
+    (lambda p: write_png(p, np.zeros((480, 640), np.uint8)), "8-bit"),
+    (lambda p: write_png(p, np.full((480, 640), 1500, np.uint16)), "nothing inside the depth band"),
+    (lambda p: write_png(p, np.full((200, 100), 750, np.uint16)), "does not match"),
+])
+def test_bad_scan_one_line_exit_2_no_outputs(runner, tmp_path, make, message):
+    scan = tmp_path / "scan.png"
+    make(scan)
+    out = runner.invoke(cli, ["fit", str(scan), "--json", str(tmp_path / "fit.json"),
+                              "--plot", str(tmp_path / "fit.png")])
+    assert out.exit_code == 2
+    assert message in out.output and "Traceback" not in out.output
+    assert len(out.output.strip().splitlines()) == 1 and "scan.png" in out.output
+    assert not (tmp_path / "fit.json").exists() and not (tmp_path / "fit.png").exists()
+
+
+def test_roi_outside_and_bad_model(runner, tmp_path):
+    scan = tmp_path / "scan.png"
+    runner.invoke(cli, ["synth", str(scan), "--seed", "1"])
+    out = runner.invoke(cli, ["fit", str(scan), "--roi", "600,400,100,100"])
+    assert out.exit_code == 2 and "outside the 640x480 image" in out.output
+    (tmp_path / "broken.mat").write_bytes(b"MATLAB junk")
+    out = runner.invoke(cli, ["fit", str(scan), "--model", str(tmp_path / "broken.mat")])
+    assert out.exit_code == 2 and "broken.mat" in out.output and "Traceback" not in out.output
+
+
+def test_model_info(runner):
+    out = runner.invoke(cli, ["model", "info", "--json"])
+    assert out.exit_code == 0
+    info = json.loads(out.output)
+    assert info["shape_components"] > 10 and "nose_tip" in info["landmarks"]

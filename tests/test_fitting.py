@@ -1,0 +1,73 @@
+import numpy as np
+import pytest
+
+from pointface.camera import KINECT_V1
+from pointface.depth import DepthMap, check_depth_map, preprocess
+from pointface.errors import InputError
+from pointface.evaluation import shape_rmse
+from pointface.fitting import FitOptions, fit
+from pointface.synth import synthesize
+
+
+def _scan(model, seed, **kwargs):
+    scan, truth = synthesize(model, rng=np.random.default_rng(seed), **kwargs)
+    return preprocess(DepthMap(check_depth_map(scan), KINECT_V1)), truth
+
+
+def _pose_error(result, truth):
+    rot = np.abs(np.subtract(result.pose.rotation_deg, truth["pose"]["rotation_deg"])).max()
+    return rot
+
+
+def test_gauss_newton_recovers_pose_and_lowers_error(default_model):
+    face, truth = _scan(default_model, 21)
+    result = fit(face, default_model, FitOptions(method="gauss-newton", components=20))
+    assert _pose_error(result, truth) < 2.0
+    assert result.metrics["relative_error_percent"] < 0.85 * result.initial_metrics["relative_error_percent"]
+    assert result.metrics["rmse_mm"] < 2.5
+    assert result.timings["fit_s"] > 0
+    d = result.to_dict()
+    assert {"shape_coefficients", "pose", "metrics", "method", "model", "timings"} <= set(d)
+
+
+def test_gauss_newton_recovers_ict_shape(ict_model):
+    face, truth = _scan(ict_model, 4)
+    result = fit(face, ict_model, FitOptions(method="gauss-newton", components=20))
+    true_alpha = truth["shape_coefficients"]
+    assert shape_rmse(ict_model, result.shape_coefficients, true_alpha) < \
+        0.6 * shape_rmse(ict_model, np.zeros(1), true_alpha)
+    assert _pose_error(result, truth) < 2.0
+
+
+def test_expression_kept_out_of_identity(ict_model):
+    scan, truth = synthesize(ict_model, rng=np.random.default_rng(8), expression=[0.6, 0, 0])
+    face = preprocess(DepthMap(check_depth_map(scan), KINECT_V1))
+    result = fit(face, ict_model, FitOptions(components=20, expression=True))
+    assert len(result.shape_coefficients) == 20
+    assert result.expression_coefficients[0] > 0.3  # jawOpen found, not folded into the shape
+
+
+@pytest.mark.parametrize("method", ["crs2", "anneal"])
+def test_search_methods_improve_on_the_mean_face(default_model, method):
+    face, truth = _scan(default_model, 2)
+    options = FitOptions(method=method, components=4, evaluations_per_phase=40, seed=1)
+    result = fit(face, default_model, options)
+    assert result.metrics["abs_error"] <= result.initial_metrics["abs_error"]
+    assert result.convergence["evaluations"] <= 4 * 40 + 4
+    again = fit(face, default_model, options)
+    assert again.shape_coefficients == result.shape_coefficients  # the seed makes it repeatable
+
+
+def test_reference_points_enter_the_error(default_model):
+    face, truth = _scan(default_model, 5)
+    points = {k: truth["landmarks_px"][k] for k in ("nose_tip", "eye_inner_left", "eye_inner_right")}
+    result = fit(face, default_model, FitOptions(components=10, landmarks_px=points))
+    assert result.metrics["landmark_error_mm"] < 6.0
+
+
+def test_unknown_method_and_landmark_refused(default_model):
+    face, _ = _scan(default_model, 5)
+    with pytest.raises(InputError, match="method 'simplex'"):
+        fit(face, default_model, FitOptions(method="simplex"))
+    with pytest.raises(InputError, match="no such landmark"):
+        fit(face, default_model, FitOptions(landmarks_px={"chin_dimple": (300, 200)}))
