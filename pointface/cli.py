@@ -13,7 +13,7 @@ from pathlib import Path
 import click
 
 from . import __version__
-from .errors import PointfaceError
+from .errors import GalleryError, PointfaceError
 
 CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 
@@ -358,6 +358,326 @@ def model_info(path, as_json):
         return
     for key, value in info.items():
         click.echo(f"{key:22s} {value}")
+
+
+# ---- recognition --------------------------------------------------------------------------------
+
+def _db_option(f):
+    return click.option("--db", "db_path", type=click.Path(dir_okay=False, path_type=Path),
+                        envvar="POINTFACE_DB", default=None,
+                        help="Gallery database (default: POINTFACE_DB, else gallery.sqlite in the "
+                             "user's data directory).")(f)
+
+
+def _open_gallery(db_path, create=True):
+    from .recognition import Gallery, default_path
+
+    return Gallery(db_path or default_path(), create=create)
+
+
+def _gallery_fit_settings(gallery, model_path, method, components, seed):
+    """Explicit options win; otherwise the gallery's own model, method and components."""
+    stored = gallery.settings()
+    model_path = model_path or stored.get("model_path")
+    method = method or stored.get("method")
+    components = components if components is not None else stored.get("components")
+    return model_path, _fit_settings(method, components, seed)
+
+
+@cli.command(context_settings=CONTEXT)
+@click.argument("person")
+@click.argument("scans", nargs=-1, required=True, type=click.Path(dir_okay=False, path_type=Path))
+@_db_option
+@_model_option
+@_fit_options
+@click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,
+              help="Fit scans in this many parallel processes.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
+def enrol(person, scans, db_path, model_path, intrinsics, method, components, near, far, band,
+          roi, median, seed, workers, quiet):
+    """Fit each scan and store the fits under PERSON in the gallery.
+
+    Enrolment is all or nothing for the scans that fit: a scan that fails to fit is reported
+    and skipped, the others are stored in one transaction. Enrolling the same file twice for a
+    person changes nothing and says so. The first enrolment fixes the gallery's model, method
+    and components; later calls use them unless told otherwise (another model is refused).
+
+    \b
+    Examples:
+      pointface enrol alice scans/alice/*.png
+      pointface enrol bob bob1.png bob2.png --db team.sqlite --workers 2
+    """
+    from .models import load_model
+    from .pipeline import fit_many
+    from .recognition import DEFAULT_CLASSIFIER, DEFAULT_FRR, file_sha256
+
+    gallery = _open_gallery(db_path)
+    model_path, settings = _gallery_fit_settings(gallery, model_path, method, components, seed)
+    model = load_model(model_path)
+    gallery.check_model(model.fingerprint)
+    todo, shas = [], {}
+    for path in scans:
+        if not path.exists():
+            click.echo(f"pointface: skipped {path}: file not found", err=True)
+            continue
+        sha = file_sha256(path)
+        if gallery.has_scan(person, sha) or sha in shas.values():
+            click.echo(f"{path}: already enrolled for {person}, nothing to do")
+            continue
+        shas[str(path)] = sha
+        todo.append(path)
+    bar = None
+    if not quiet and sys.stderr.isatty() and todo:
+        from tqdm import tqdm
+        bar = tqdm(total=len(todo), desc=f"enrol {person}", unit="scan", file=sys.stderr)
+    try:
+        results = fit_many(todo, model_path or "default", settings, intrinsics_spec=intrinsics,
+                           preprocessing=_preprocessing(near, far, band, roi, median), workers=workers,
+                           on_done=(lambda r: bar.update(1)) if bar else None)
+    finally:
+        if bar:
+            bar.close()
+    good = []
+    for path, result, error in results:
+        if error:
+            click.echo(f"pointface: skipped {path}: {error}", err=True)
+        else:
+            good.append((path, shas[path], result))
+    if not good:
+        if todo:
+            click.echo(f"pointface: error: no scan of {person} could be fitted; gallery unchanged", err=True)
+            sys.exit(2)
+        return
+    record = {"model_path": str(model_path or "default"), "model_fingerprint": model.fingerprint,
+              "method": settings.method, "components": settings.components}
+    added, duplicates = gallery.enrol(person, good, record)
+    gallery.trained(DEFAULT_CLASSIFIER, DEFAULT_FRR)  # train and calibrate now, not per probe
+    click.echo(f"enrolled {added} scan(s) of {person} in {gallery.path}"
+               + (f" ({len(duplicates)} already there)" if duplicates else ""))
+
+
+@cli.command(context_settings=CONTEXT)
+@click.argument("probes", nargs=-1, required=True, type=click.Path(dir_okay=False, path_type=Path))
+@_db_option
+@_model_option
+@_fit_options
+@click.option("--classifier", type=click.Choice(["min-distance", "weighted", "svm-linear",
+                                                 "svm-quadratic", "svm"]), default=None,
+              help="min-distance (default, best in `pointface evaluate`), weighted (thesis eq. "
+                   "7.1), svm (one-vs-all, polynomial kernel), svm-linear, svm-quadratic.")
+@click.option("--threshold", type=float, default=None,
+              help="Reject a best match scoring below this (default: calibrated on the gallery "
+                   "by leave-one-out to a 5 % false-rejection rate).")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="Write a list with one object per probe ('-' for stdout).")
+@click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,
+              help="Fit probes in this many parallel processes.")
+def identify(probes, db_path, model_path, intrinsics, method, components, near, far, band, roi,
+             median, seed, classifier, threshold, json_path, workers):
+    """Identify each probe scan as an enrolled person, or as unknown.
+
+    Each probe is fitted with the gallery's model, method and components; its identity
+    coefficients (never the pose) are classified. One line per probe: the person (or unknown),
+    the score and the runner-up. A probe that cannot be fitted is reported and skipped.
+
+    \b
+    Examples:
+      pointface identify probe.png
+      pointface identify probes/*.png --classifier svm --json out.json
+    """
+    from .models import load_model
+    from .pipeline import fit_many
+    from .recognition import DEFAULT_CLASSIFIER, DEFAULT_FRR, identify as identify_coefficients
+
+    gallery = _open_gallery(db_path, create=False)
+    if not gallery.people():
+        raise GalleryError(f"{gallery.path}: the gallery is empty; enrol people first")
+    model_path, settings = _gallery_fit_settings(gallery, model_path, method, components, seed)
+    model = load_model(model_path)
+    gallery.check_model(model.fingerprint)
+    name = classifier or DEFAULT_CLASSIFIER
+    clf, calibrated = gallery.trained(name, DEFAULT_FRR)
+    limit = calibrated if threshold is None else threshold
+    k = len(clf.centroids_[0]) if hasattr(clf, "centroids_") else clf.n_features_in_
+    results = fit_many(probes, model_path or "default", settings, intrinsics_spec=intrinsics,
+                       preprocessing=_preprocessing(near, far, band, roi, median), workers=workers)
+    out, failed = [], 0
+    for path, result, error in results:
+        if error:
+            click.echo(f"pointface: skipped {path}: {error}", err=True)
+            failed += 1
+            continue
+        coefficients = list(result.shape_coefficients)[:k]
+        match = identify_coefficients(clf, [coefficients], limit)[0]
+        out.append({"scan": path, "person": match.person, "score": match.score,
+                    "best_match": match.best, "runner_up": match.runner_up,
+                    "runner_up_score": match.runner_up_score, "threshold": limit,
+                    "classifier": name, "fit": result.to_dict()})
+        who = match.person or "unknown"
+        runner = f", runner-up {match.runner_up} ({match.runner_up_score:.3f})" if match.runner_up else ""
+        if json_path is None or str(json_path) != "-":
+            click.echo(f"{path}: {who} (score {match.score:.3f}"
+                       + (f", best match {match.best}" if match.person is None else "") + f"{runner})")
+    if json_path:
+        if str(json_path) == "-":
+            click.echo(json.dumps(out, indent=2))
+        else:
+            _write_json(json_path, out)
+    if failed and not out:
+        sys.exit(2)
+
+
+@cli.group(context_settings=CONTEXT)
+def gallery():
+    """List, inspect, remove and export enrolled people.
+
+    \b
+    Examples:
+      pointface gallery list
+      pointface gallery show alice
+      pointface gallery remove alice
+      pointface gallery export fits.csv
+    """
+
+
+@gallery.command("list", context_settings=CONTEXT)
+@_db_option
+@click.option("--json", "as_json", is_flag=True, help="Print as JSON.")
+def gallery_list(db_path, as_json):
+    """The enrolled people and how many scans each has."""
+    g = _open_gallery(db_path, create=False)
+    people = g.people()
+    if as_json:
+        click.echo(json.dumps({"gallery": str(g.path), "settings": g.settings(),
+                               "people": [{"person": p, "scans": n} for p, n in people]}, indent=2))
+        return
+    s = g.settings()
+    if s:
+        click.echo(f"{g.path}: model {s['model_path']} ({s['model_fingerprint']}), {s['method']}, "
+                   f"{s['components']} components")
+    for person, n in people:
+        click.echo(f"{person}\t{n} scan(s)")
+    if not people:
+        click.echo("(no one enrolled)")
+
+
+@gallery.command("show", context_settings=CONTEXT)
+@click.argument("person")
+@_db_option
+@click.option("--json", "as_json", is_flag=True, help="Print as JSON.")
+def gallery_show(person, db_path, as_json):
+    """The scans of one person: file, fit error and first coefficients."""
+    rows = _open_gallery(db_path, create=False).scans(person)
+    if as_json:
+        click.echo(json.dumps(rows, indent=2))
+        return
+    for r in rows:
+        coeffs = " ".join(f"{a:+.2f}" for a in r["coefficients"][:6])
+        click.echo(f"{r['path']}  delta_r {r['metrics']['relative_error_percent']:.2f} %  "
+                   f"{r['method']}  {coeffs} ...")
+
+
+@gallery.command("remove", context_settings=CONTEXT)
+@click.argument("person")
+@_db_option
+def gallery_remove(person, db_path):
+    """Remove a person and all of their scans."""
+    g = _open_gallery(db_path, create=False)
+    n = g.remove(person)
+    click.echo(f"removed {person} ({n} scan(s)) from {g.path}")
+
+
+@gallery.command("export", context_settings=CONTEXT)
+@click.argument("output", type=click.Path(dir_okay=False, path_type=Path))
+@_db_option
+def gallery_export(output, db_path):
+    """Write every enrolled scan as a CSV row: person, file, coefficients a1..aN, pose, errors."""
+    import pandas as pd
+
+    rows = _open_gallery(db_path, create=False).scans()
+    table = pd.DataFrame([{"person": r["person"], "path": r["path"], "sha256": r["sha256"],
+                           "method": r["method"],
+                           "relative_error_percent": r["metrics"]["relative_error_percent"],
+                           **{f"rotation_{a}_deg": v for a, v in zip("xyz", r["pose"]["rotation_deg"])},
+                           **{f"a{i + 1}": c for i, c in enumerate(r["coefficients"])}} for r in rows])
+    tmp = output.with_name(output.name + ".part")
+    table.to_csv(tmp, index=False)
+    tmp.replace(output)
+    click.echo(f"wrote {len(table)} scan(s) to {output}")
+
+
+@cli.command(context_settings=CONTEXT)
+@_model_option
+@click.option("--people", type=click.IntRange(2, 1000), default=9, show_default=True,
+              help="Synthetic people; the last one is never enrolled.")
+@click.option("--scans", type=click.IntRange(0, 100), default=12, show_default=True,
+              help="Scans per person (0: 10-15 at random, as in the thesis).")
+@click.option("--enrolled", type=click.IntRange(1, 99), default=7, show_default=True,
+              help="Scans per known person that are enrolled; the rest are probes.")
+@click.option("--hair-mm", type=click.FloatRange(0, 60), default=0.0, show_default=True,
+              help="Hair on every second scan.")
+@click.option("--method", type=click.Choice(["gauss-newton", "crs2", "isres", "mlsl", "anneal"]),
+              default="gauss-newton", show_default=True, help="Fitting method.")
+@click.option("--components", type=click.IntRange(1, 1000), default=None,
+              help="Shape components (default 20 for gauss-newton, else 10).")
+@click.option("--seed", type=int, default=0, show_default=True, help="People, poses and noise.")
+@click.option("--csv", "csv_prefix", type=click.Path(path_type=Path), default=None,
+              help="Write PREFIX_summary.csv and PREFIX_scores.csv.")
+@click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write the confusion matrix and open-set ROC as a PNG.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
+def evaluate(model_path, people, scans, enrolled, hair_mm, method, components, seed, csv_prefix,
+             plot, quiet):
+    """Run the thesis's recognition protocol on synthetic people.
+
+    PEOPLE random identities, SCANS Kinect v1 scans each in random poses (made as
+    `pointface synth` makes them), all fitted; the first ENROLLED scans of every person but the
+    last are enrolled, the rest identified, and the last person is never enrolled and should be
+    rejected. Prints, per classifier (like thesis figure 7.9): training and test accuracy, the
+    share of known probes rejected, how many of the unknown person's scans were rejected, and
+    the detection-and-identification rate (DIR) at a few false-positive identification rates.
+
+    \b
+    Examples:
+      pointface evaluate --people 9 --scans 12
+      pointface evaluate --model ICT-FaceKit/FaceXModel --hair-mm 8 --plot eval.png --csv eval
+    """
+    from .evaluation import fit_people, thesis_protocol
+    from .models import load_model
+
+    model = load_model(model_path)
+    settings = _fit_settings(method, components, seed)
+    total = people * scans if scans else None
+    bar = None
+    if not quiet and sys.stderr.isatty():
+        from tqdm import tqdm
+        bar = tqdm(total=total, desc="fit synthetic scans", unit="scan", file=sys.stderr)
+    try:
+        fits = fit_people(model, people, scans, settings, seed=seed, hair_mm=hair_mm,
+                          progress=bar.update if bar else None)
+    finally:
+        if bar:
+            bar.close()
+    summary, scores = thesis_protocol(fits, enrolled_scans=enrolled)
+    click.echo(f"{model.name}: {people} people, {len(fits)} scans, {settings.method} with "
+               f"{settings.components} components; median delta_r "
+               f"{fits.delta_r_percent.median():.2f} %, median shape RMSE "
+               f"{fits.shape_rmse_mm.median():.2f} mm, median fit {fits.fit_s.median():.2f} s")
+    shown = summary.copy()
+    for col in ("train_accuracy", "test_accuracy", "known_rejected", "dir_at_fpir_0",
+                "dir_at_fpir_0.1", "dir_at_fpir_0.25"):
+        shown[col] = (100 * shown[col]).map(lambda v: f"{v:.1f} %")
+    shown["unknown_rejected"] = [f"{r} of {n}" for r, n in zip(summary.unknown_rejected, summary.unknown_probes)]
+    shown = shown.drop(columns=["unknown_probes", "threshold"])
+    click.echo(shown.to_string(index=False))
+    if csv_prefix:
+        summary.to_csv(f"{csv_prefix}_summary.csv", index=False)
+        scores.to_csv(f"{csv_prefix}_scores.csv", index=False)
+    if plot:
+        from .plots import recognition_figure
+
+        best = summary.sort_values("test_accuracy", ascending=False).classifier.iloc[0]
+        recognition_figure(scores, best, plot)
 
 
 def main():

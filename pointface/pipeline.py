@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import replace
+from functools import lru_cache
 from pathlib import Path
 
 from .camera import Intrinsics
@@ -45,3 +46,49 @@ def fit_file(path, model: MorphableModel, options: FitOptions = FitOptions(), *,
     result = fit(face, model, options, range_mm=band_range_mm(preprocessing, face), progress=progress)
     timings = {**result.timings, "total_s": time.perf_counter() - start}
     return replace(result, timings=timings, scan=str(path)), face
+
+
+def fit_many(paths, model_path, options: FitOptions, *, intrinsics_spec, preprocessing,
+             workers: int = 1, on_done=None):
+    """Fit several scan files, in `workers` processes when > 1. Returns a list of
+    (path, FitResult or None, error message or None) in the order of `paths`."""
+    jobs = [(str(p), model_path, options, intrinsics_spec, preprocessing) for p in paths]
+    results = [None] * len(jobs)
+    if workers > 1 and len(jobs) > 1:
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = {pool.submit(_fit_job, job): i for i, job in enumerate(jobs)}
+            for future in as_completed(futures):
+                results[futures[future]] = future.result()
+                if on_done:
+                    on_done(results[futures[future]])
+    else:
+        for i, job in enumerate(jobs):
+            results[i] = _fit_job(job)
+            if on_done:
+                on_done(results[i])
+    return results
+
+
+def _fit_job(job):
+    """One scan in a worker: (path, result, None) or (path, None, the one-line reason)."""
+    from .camera import resolve_intrinsics
+    from .errors import PointfaceError
+
+    path, model_path, options, intrinsics_spec, preprocessing = job
+    try:
+        model = _cached_model(model_path)
+        result, _ = fit_file(path, model, options, intrinsics=resolve_intrinsics(intrinsics_spec, Path(path)),
+                             preprocessing=preprocessing)
+        return path, result, None
+    except PointfaceError as exc:
+        return path, None, str(exc)
+
+
+@lru_cache(maxsize=2)
+def _cached_model(model_path):
+    """One model load per worker process, however many scans it fits."""
+    from .models import load_model
+
+    return load_model(model_path)

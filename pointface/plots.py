@@ -48,3 +48,41 @@ def fit_figure(scan_mm: np.ndarray, model_mm: np.ndarray, path, *, title: str = 
         fig.suptitle(title)
     save_figure(fig, path)
     plt.close(fig)
+
+
+def recognition_figure(scores, classifier: str, path) -> None:
+    """Confusion matrix of one classifier's probes and the DET-like ROC of every classifier:
+    correct identification of known people against false acceptance of the unknown person."""
+    import numpy as np
+
+    plt = _pyplot()
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 5))
+    part = scores[scores.classifier == classifier]
+    labels = sorted(set(part.truth) | set(part.best))
+    index = {l: i for i, l in enumerate(labels)}
+    matrix = np.zeros((len(labels), len(labels)), int)
+    for t, b in zip(part.truth, part.best):
+        matrix[index[t], index[b]] += 1
+    ax1.imshow(matrix, cmap="Blues")
+    ax1.set_xticks(range(len(labels)), labels, rotation=60, fontsize=7)
+    ax1.set_yticks(range(len(labels)), labels, fontsize=7)
+    for (i, j), n in np.ndenumerate(matrix):
+        if n:
+            ax1.text(j, i, str(n), ha="center", va="center", fontsize=7)
+    ax1.set_xlabel("best match")
+    ax1.set_ylabel("true person (last: never enrolled)")
+    ax1.set_title(f"confusion, {classifier}")
+    for name, group in scores.groupby("classifier"):
+        known = group[group.enrolled]
+        unknown = group[~group.enrolled]
+        thresholds = np.sort(group.score.unique())[::-1]
+        fpir = [np.mean(unknown.score >= t) if len(unknown) else 0 for t in thresholds]
+        dir_ = [np.mean((known.score >= t) & (known.truth == known.best)) for t in thresholds]
+        ax2.step(fpir, dir_, where="post", label=name)
+    ax2.set_xlabel("false positive identification rate (unknown person accepted)")
+    ax2.set_ylabel("detection and identification rate")
+    ax2.set_title("open-set ROC")
+    ax2.legend(fontsize=8)
+    ax2.grid(alpha=0.3)
+    save_figure(fig, path)
+    plt.close(fig)
