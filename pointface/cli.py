@@ -463,8 +463,9 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
 @_fit_options
 @click.option("--classifier", type=click.Choice(["min-distance", "weighted", "svm-linear",
                                                  "svm-quadratic", "svm"]), default=None,
-              help="min-distance (default, best in `pointface evaluate`), weighted (thesis eq. "
-                   "7.1), svm (one-vs-all, polynomial kernel), svm-linear, svm-quadratic.")
+              help="svm-linear (default: best in `pointface evaluate`, see BENCHMARKS.md), "
+                   "min-distance, weighted (thesis eq. 7.1), svm (one-vs-all, polynomial "
+                   "kernel), svm-quadratic.")
 @click.option("--threshold", type=float, default=None,
               help="Reject a best match scoring below this (default: calibrated on the gallery "
                    "by leave-one-out to a 5 % false-rejection rate).")

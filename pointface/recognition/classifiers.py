@@ -6,7 +6,7 @@
   (1 / pooled within-person variance from the enrolment).
 - SVMClassifier: one-versus-all SVMs, winner takes all by decision value (thesis 7.3), with
   linear, quadratic or polynomial (cubic) kernels.
-`decision_function` is "higher is more like this person" for all three (negative distances for
+`class_scores` (n, n_classes) is "higher is more like this person" for all three (negative distances for
 the distance classifiers), which is what the open-set threshold is set on.
 """
 from __future__ import annotations
@@ -16,25 +16,38 @@ from sklearn.base import BaseEstimator, ClassifierMixin
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 
+def _sklearn_decision(scores):
+    """scikit-learn's convention: one column per class, but a single one for two classes."""
+    return scores[:, 1] - scores[:, 0] if scores.shape[1] == 2 else scores
+
+
 class _CentroidClassifier(ClassifierMixin, BaseEstimator):
     def _weights(self, X, y):
         return np.ones(X.shape[1])
 
     def fit(self, X, y):
+        from sklearn.utils.multiclass import check_classification_targets
+
         X, y = validate_data(self, X, y)
+        check_classification_targets(y)
         self.classes_, codes = np.unique(y, return_inverse=True)
         self.centroids_ = np.stack([X[codes == i].mean(axis=0) for i in range(len(self.classes_))])
         self.weights_ = self._weights(X, codes)
         return self
 
-    def decision_function(self, X):
+    def class_scores(self, X):
+        """(n, n_classes): minus the (weighted) distance to each person's mean."""
         check_is_fitted(self)
         X = validate_data(self, X, reset=False)
         d = ((X[:, None, :] - self.centroids_[None]) ** 2 * self.weights_).sum(axis=2)
         return -np.sqrt(d)
 
+    def decision_function(self, X):
+        return _sklearn_decision(self.class_scores(X))
+
     def predict(self, X):
-        return self.classes_[np.argmax(self.decision_function(X), axis=1)]
+        scores = self.class_scores(X)
+        return self.classes_[np.argmax(scores, axis=1)]
 
 
 class MinimumDistanceClassifier(_CentroidClassifier):
@@ -95,7 +108,8 @@ class SVMClassifier(ClassifierMixin, BaseEstimator):
         self.estimator_ = OneVsRestClassifier(svc).fit(X, y)
         return self
 
-    def decision_function(self, X):
+    def class_scores(self, X):
+        """(n, n_classes): each one-versus-all SVM's decision value."""
         check_is_fitted(self)
         X = validate_data(self, X, reset=False)
         if self.single_:
@@ -103,8 +117,12 @@ class SVMClassifier(ClassifierMixin, BaseEstimator):
         scores = self.estimator_.decision_function(X)
         return scores if scores.ndim == 2 else np.stack([-scores, scores], axis=1)
 
+    def decision_function(self, X):
+        return _sklearn_decision(self.class_scores(X))
+
     def predict(self, X):
-        return self.classes_[np.argmax(self.decision_function(X), axis=1)]
+        scores = self.class_scores(X)
+        return self.classes_[np.argmax(scores, axis=1)]
 
 
 CLASSIFIERS = {
@@ -114,7 +132,7 @@ CLASSIFIERS = {
     "svm-quadratic": lambda: SVMClassifier(kernel="quadratic"),
     "svm": lambda: SVMClassifier(kernel="polynomial"),
 }
-DEFAULT_CLASSIFIER = "min-distance"
+DEFAULT_CLASSIFIER = "svm-linear"  # best in `pointface evaluate`: see BENCHMARKS.md
 
 
 def make_classifier(name: str):

@@ -34,7 +34,7 @@ def genuine_scores_loo(name: str, X: np.ndarray, y: np.ndarray) -> np.ndarray:
             continue
         clf = make_classifier(name).fit(X[keep], y[keep])
         column = int(np.flatnonzero(clf.classes_ == y[i])[0])
-        scores.append(clf.decision_function(X[i:i + 1])[0, column])
+        scores.append(clf.class_scores(X[i:i + 1])[0, column])
     return np.asarray(scores)
 
 
@@ -48,7 +48,7 @@ def calibrate_threshold(name: str, X: np.ndarray, y: np.ndarray, target_frr: flo
 
 def identify(classifier, X: np.ndarray, threshold: float) -> list[Match]:
     """Best match per row of X, rejected as unknown below `threshold`."""
-    scores = classifier.decision_function(np.atleast_2d(X))
+    scores = classifier.class_scores(np.atleast_2d(X))
     out = []
     for row in scores:
         order = np.argsort(row)[::-1]
