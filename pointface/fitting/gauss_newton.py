@@ -181,6 +181,14 @@ def gauss_newton_fit(problem: FitProblem, start: Pose, schedule: GaussNewtonSche
     return state.pose(), state.alpha, state.beta, info
 
 
+def _minus_skew(q: np.ndarray) -> np.ndarray:
+    """-[q]x for each row of q (m, 3): the derivative of (w x q) with respect to w, (m, 3, 3)."""
+    out = np.zeros((len(q), 3, 3))
+    out[:, 0, 1], out[:, 0, 2], out[:, 1, 2] = q[:, 2], -q[:, 1], q[:, 0]
+    out[:, 1, 0], out[:, 2, 0], out[:, 2, 1] = -q[:, 2], q[:, 1], -q[:, 0]
+    return out
+
+
 def _posed(problem, state, blocks):
     y = problem.mean + blocks @ np.concatenate([state.alpha, state.beta])
     return state.s * y @ (state.rotation @ MODEL_TO_CAMERA).T + state.t
@@ -270,10 +278,7 @@ def _linearise(problem, state, blocks, x_all, subset, visible, surface, max_dist
     # Point-to-point rows, weak: they keep the fit from sliding along flat regions.
     wp = schedule.point_to_point_weight ** 2
     j_pt = np.zeros((m, 3, 7 + a.shape[2]))
-    qx = np.zeros((m, 3, 3))
-    qx[:, 0, 1], qx[:, 0, 2], qx[:, 1, 2] = q[:, 2], -q[:, 1], q[:, 0]
-    qx[:, 1, 0], qx[:, 2, 0], qx[:, 2, 1] = -q[:, 2], q[:, 1], -q[:, 0]
-    j_pt[:, :, :3] = qx                          # d(w x q)/dw = -[q]x
+    j_pt[:, :, :3] = _minus_skew(q)              # d(w x q)/dw = -[q]x
     j_pt[:, :, 3:6] = np.eye(3)
     j_pt[:, :, 6] = q
     j_pt[:, :, 7:] = a_cam
@@ -287,10 +292,7 @@ def _linearise(problem, state, blocks, x_all, subset, visible, surface, max_dist
         idx = problem.landmark_index
         ql = x_all[idx] - state.t
         jl = np.zeros((len(idx), 3, 7 + a.shape[2]))
-        qlx = np.zeros((len(idx), 3, 3))
-        qlx[:, 0, 1], qlx[:, 0, 2], qlx[:, 1, 2] = ql[:, 2], -ql[:, 1], ql[:, 0]
-        qlx[:, 1, 0], qlx[:, 2, 0], qlx[:, 2, 1] = -ql[:, 2], ql[:, 1], -ql[:, 0]
-        jl[:, :, :3] = qlx
+        jl[:, :, :3] = _minus_skew(ql)
         jl[:, :, 3:6] = np.eye(3)
         jl[:, :, 6] = ql
         jl[:, :, 7:] = np.einsum("ij,mjk->mik", linear, blocks[idx])

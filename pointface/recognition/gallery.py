@@ -120,8 +120,8 @@ class Gallery:
 
     # ---- writing --------------------------------------------------------------------------
     def enrol(self, person: str, fits: list, settings: dict) -> tuple[int, list]:
-        """Store FitResults (with their files' sha256 in `fit.sha256` pairs) under `person`, all or
-        nothing. `fits` is a list of (path, sha256, FitResult). Returns (added, duplicates)."""
+        """Store fits under `person`, all or nothing. `fits` is a list of (path, file sha256,
+        FitResult); a file already stored for this person is skipped. Returns (added, duplicates)."""
         if not person or not person.strip():
             raise GalleryError("a person needs a non-empty name")
         now = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
