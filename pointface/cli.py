@@ -499,7 +499,7 @@ def identify(probes, db_path, model_path, intrinsics, method, components, near, 
     name = classifier or DEFAULT_CLASSIFIER
     clf, calibrated = gallery.trained(name, DEFAULT_FRR)
     limit = calibrated if threshold is None else threshold
-    k = len(clf.centroids_[0]) if hasattr(clf, "centroids_") else clf.n_features_in_
+    k = clf.n_features_in_  # the gallery's coefficient count
     results = fit_many(probes, model_path or "default", settings, intrinsics_spec=intrinsics,
                        preprocessing=_preprocessing(near, far, band, roi, median), workers=workers)
     out, failed = [], 0
