@@ -17,6 +17,9 @@ MIN_VALID_PIXELS = 100
 # not a Kinect scan; a face at 20 m is not either).
 METRES_IF_BELOW = 20.0
 FACE_RADIUS_MM = 90.0   # ter Haar and Veltkamp used 100 mm; a little less keeps it inside the model crop
+NOSE_CONTEXT_MM = 20.0  # Gaussian sigma of the surroundings the nose tip must stand out from
+NOSE_NEARNESS = 0.5     # prominence traded per mm behind the nearest point (tuned on synthetic
+                        # scans with hair, pitch +-12 deg, yaw +-20 deg: 0 of 120 misses > 10 px)
 FACE_DEPTH_MM = 60.0    # and no further behind the nose tip than the model crop (100 mm, 70 mm) reaches
 
 
@@ -195,20 +198,37 @@ def crop_roi(depth: DepthMap, roi: tuple[int, int, int, int]) -> DepthMap:
 
 
 def nose_tip_pixel(depth: DepthMap) -> tuple[int, int]:
-    """(u, v) of the nose tip: the nearest point of the largest connected blob (the head)."""
-    from scipy.ndimage import label, median_filter
+    """(u, v) of the nose tip on the largest connected blob (the head).
 
-    valid = depth.valid
-    labels, n = label(valid)
+    Not simply the nearest point: hair over a forehead tilted toward the camera, or a chin when
+    the head is bowed, can be nearer than the nose. The nose is the point that stands out most
+    from its surroundings (the mean depth within ~NOSE_CONTEXT_MM, holes and background ignored),
+    with a mild preference for near points (NOSE_NEARNESS mm of prominence per mm of depth).
+    """
+    from scipy.ndimage import gaussian_filter, label, median_filter
+
+    labels, n = label(depth.valid)
     if n == 0:
         raise InputError(f"{depth.source}: no depth left to find a face in")
     sizes = np.bincount(labels.ravel())
     sizes[0] = 0
     blob = labels == int(np.argmax(sizes))
     # A median filter keeps single flying pixels from being taken for the nose.
-    smooth = median_filter(np.where(blob, depth.depth_mm, 1e9), size=5)
-    smooth[~blob] = np.inf
-    v, u = np.unravel_index(int(np.argmin(smooth)), smooth.shape)
+    smooth = median_filter(np.where(blob, depth.depth_mm, 0.0), size=5)
+    ok = blob & (smooth > 0)
+    if not ok.any():
+        ok, smooth = blob, np.where(blob, depth.depth_mm, 0.0)
+    nearest = smooth[ok].min()
+    sigma_px = NOSE_CONTEXT_MM * depth.intrinsics.fx / nearest
+    # Normalised convolution: the surroundings' mean over valid pixels only.
+    support = gaussian_filter(ok.astype(float), sigma_px)
+    surroundings = gaussian_filter(np.where(ok, smooth, 0.0), sigma_px) / np.maximum(support, 1e-9)
+    score = surroundings - smooth - NOSE_NEARNESS * (smooth - nearest)
+    # Points with most of their surroundings missing lie on the blob's rim, never the nose.
+    score[~ok | (support < 0.5)] = -np.inf
+    if not np.isfinite(score).any():
+        score = np.where(ok, -smooth, -np.inf)
+    v, u = np.unravel_index(int(np.argmax(score)), score.shape)
     return int(u), int(v)
 
 

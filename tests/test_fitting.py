@@ -39,6 +39,19 @@ def test_gauss_newton_recovers_ict_shape(ict_model):
     assert _pose_error(result, truth) < 2.0
 
 
+def test_coarse_alignment_holds_a_turned_face_under_hair(ict_model):
+    """Yaw -19 deg and 10 mm of hair: plain point-to-plane ICP once leapt off this face."""
+    from pointface.fitting.icp import coarse_align
+    from pointface.fitting.problem import FitProblem
+    from pointface.pose import Pose
+
+    face, truth = _scan(ict_model, 1005, hair_mm=10.0)
+    pose, info = coarse_align(FitProblem(face, ict_model, FitOptions(), 100.0))
+    true_rotation = Pose.from_dict(truth["pose"]).rotation
+    angle = np.degrees(np.arccos(np.clip((np.trace(pose.rotation.T @ true_rotation) - 1) / 2, -1, 1)))
+    assert angle < 6.0 and info["icp_fitness"] > 0.5
+
+
 def test_expression_kept_out_of_identity(ict_model):
     scan, truth = synthesize(ict_model, rng=np.random.default_rng(8), expression=[0.6, 0, 0])
     face = preprocess(DepthMap(check_depth_map(scan), KINECT_V1))

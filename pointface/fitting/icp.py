@@ -11,6 +11,8 @@ from .problem import FitProblem
 # Point-to-plane ICP from coarse to fine correspondence distances (mm).
 ICP_DISTANCES_MM = (30.0, 15.0, 8.0)
 ICP_ITERATIONS = 30
+# Every third vertex of the crop is plenty for a rigid alignment and halves its time.
+ICP_VERTEX_STRIDE = 3
 
 
 def initial_guess(problem: FitProblem) -> Pose:
@@ -31,16 +33,21 @@ def coarse_align(problem: FitProblem, start: Pose | None = None) -> tuple[Pose, 
     target.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
     target.orient_normals_towards_camera_location(np.zeros(3))
     # Source points in the camera's axes (B applied), so ICP's rigid transform is R and t.
-    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(problem.mean @ MODEL_TO_CAMERA.T))
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
+        problem.mean[::ICP_VERTEX_STRIDE] @ MODEL_TO_CAMERA.T))
     transform = np.eye(4)
     transform[:3, :3] = start.rotation
     transform[:3, 3] = start.translation_mm
     result = None
+    registration = o3d.pipelines.registration
     for distance in ICP_DISTANCES_MM:
-        result = o3d.pipelines.registration.registration_icp(
-            source, target, distance, transform,
-            o3d.pipelines.registration.TransformationEstimationPointToPlane(),
-            o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=ICP_ITERATIONS))
+        # A Tukey kernel: plain point-to-plane ICP can leap off a turned face in one step
+        # (seen at 20 deg of yaw: fitness 0.9 -> 0) when a few far pairs dominate the system.
+        estimation = registration.TransformationEstimationPointToPlane(
+            registration.TukeyLoss(k=distance / 2))
+        result = registration.registration_icp(
+            source, target, distance, transform, estimation,
+            registration.ICPConvergenceCriteria(max_iteration=ICP_ITERATIONS))
         transform = np.asarray(result.transformation)
     pose = Pose.from_rotation(transform[:3, :3], transform[:3, 3], 1.0)
     return pose, {"icp_fitness": float(result.fitness), "icp_inlier_rmse_mm": float(result.inlier_rmse)}
