@@ -6,14 +6,29 @@ from pathlib import Path
 import numpy as np
 
 
+class VertexNormals:
+    """Area-weighted unit vertex normals of a fixed triangle list: the sum over each vertex's
+    triangles is one sparse product, built once, so a fitter can afford it every iteration."""
+
+    def __init__(self, triangles: np.ndarray, n_vertices: int):
+        from scipy.sparse import csr_matrix
+
+        triangles = np.asarray(triangles)
+        rows = triangles.T.ravel()
+        cols = np.tile(np.arange(len(triangles)), 3)
+        self.triangles = triangles
+        self._sum = csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_vertices, len(triangles)))
+
+    def __call__(self, vertices: np.ndarray) -> np.ndarray:
+        """(n, 3) unit normals; unreferenced vertices get (0, 0, 0)."""
+        tri = vertices[self.triangles]
+        n = self._sum @ np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
 def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals (n, 3); unreferenced vertices get (0, 0, 0)."""
-    tri = vertices[triangles]
-    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    n = np.zeros_like(vertices, dtype=np.float64)
-    for i in range(3):
-        np.add.at(n, triangles[:, i], face_n)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    return VertexNormals(triangles, len(vertices))(vertices)
 
 
 def write_ply(path, vertices_mm: np.ndarray, triangles: np.ndarray) -> None:

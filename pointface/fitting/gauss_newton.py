@@ -4,34 +4,63 @@ Every crop vertex (or a sub-sample, coarse to fine) is projected into the scan (
 association through the intrinsics) and pulled onto the scan's tangent plane there (point-to-
 plane, plus a weak point-to-point term). The model is linear in its coefficients, so their
 Jacobian is the basis itself; the pose is updated by a small rotation on SO(3), a translation and
-a relative scale. A Huber loss with its scale from the residuals' MAD and correspondence rejection
-(distance, normal angle, back-facing or hidden vertices) keep hair, holes and the neck out; a
-Tikhonov prior on the coefficients (they are in sigmas) keeps every component usable.
+a relative scale. A Tikhonov prior on the coefficients (they are in sigmas) keeps every component
+usable.
+
+Robustness. Hair over the forehead looks to a least-squares fit like a fuller forehead, and a
+20-component model can grow one. So the coarse level fits the face below the brows only, with a
+loss that lets points far in front of the model go (Tukey's biweight there, Huber behind); the
+forehead is then predicted from the rest of the face. From that prediction, scan patches well in
+front of the model are taken for occluders (hair, a hand, a beard) and left out, and the fine
+level fits every vertex with a symmetric Huber loss (a one-sided loss biases a fit under
+symmetric noise). Correspondences are also rejected by distance, normal angle, and for back-
+facing or self-hidden vertices; the Huber scale comes from the residuals' MAD.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import gaussian_filter
 
-from ..camera import backproject
-from ..mesh import vertex_normals
 from ..pose import MODEL_TO_CAMERA, Pose
 from ..render import depth_along_rays
 from .problem import FitProblem
 
 
 @dataclass(frozen=True)
-class GaussNewtonSchedule:
-    """Coarse-to-fine levels: (vertex stride, rejection distance mm, iterations)."""
+class Level:
+    """One stage of the coarse-to-fine schedule.
 
-    levels: tuple = ((4, 15.0, 8), (2, 8.0, 6), (1, 5.0, 6))
+    stride : fit every stride-th crop vertex
+    max_distance_mm : correspondences further apart than this are rejected
+    iterations : at most this many Levenberg-Marquardt steps
+    occluder_k : Tukey's c, in robust scales, for scan points in front of the model (0: Huber on
+        both sides)
+    max_height_mm : only vertices at most this far above the nose tip (on the mean face); None: all
+    """
+
+    stride: int
+    max_distance_mm: float
+    iterations: int
+    occluder_k: float = 0.0
+    max_height_mm: float | None = None
+
+
+@dataclass(frozen=True)
+class GaussNewtonSchedule:
+    """The levels and the constants of the loss. Tuned on synthetic Kinect v1 scans of ICT and
+    default-model faces with and without hair (benchmarks/fit_methods.py)."""
+
+    levels: tuple = (Level(4, 15.0, 8, occluder_k=3.0, max_height_mm=35.0),  # below the brows
+                     Level(1, 5.0, 6))
     noise_mm: float = 1.5          # the sensor's noise: the unit in which residuals are weighed
     point_to_point_weight: float = 0.1
     max_normal_angle_deg: float = 60.0
     huber_k: float = 1.345
+    occluder_mm: float = 4.0       # scan patches this much in front of the model are occluders
+    occluder_grow_px: int = 5      # and so are their borders, where hair thins out
     scale_sigma: float = 0.005     # prior on the scale: sensor and model are metric, size is shape
+    visibility_every: int = 4      # iterations between self-occlusion and occluder updates
     landmark_vertex_weight: float = 50.0  # one reference point counts as this many vertices
 
 
@@ -43,67 +72,6 @@ def _skew_rotation(w: np.ndarray) -> np.ndarray:
     k = w / theta
     kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
     return np.eye(3) + np.sin(theta) * kx + (1 - np.cos(theta)) * kx @ kx
-
-
-class _ScanSurface:
-    """Back-projected scan points and normals (from a lightly smoothed depth) per pixel."""
-
-    def __init__(self, problem: FitProblem):
-        depth = problem.scan.depth_mm
-        valid = depth > 0
-        h, w = depth.shape
-        v, u = np.indices((h, w))
-        k = problem.scan.intrinsics
-        # Normalised convolution ignores holes; the normals then see ~2 px of smoothing only.
-        weight = gaussian_filter(valid.astype(float), 1.5)
-        smooth = gaussian_filter(np.where(valid, depth, 0.0), 1.5) / np.maximum(weight, 1e-6)
-        p = backproject(k, u, v, smooth)
-        du = np.zeros_like(p)
-        dv = np.zeros_like(p)
-        du[:, 1:-1] = p[:, 2:] - p[:, :-2]
-        dv[1:-1] = p[2:] - p[:-2]
-        n = np.cross(du, dv)
-        n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-        n *= -np.sign(np.sum(n * p, axis=-1, keepdims=True))  # toward the camera
-        near = np.ones_like(valid)
-        near[:, 1:-1] &= valid[:, 2:] & valid[:, :-2]
-        near[1:-1] &= valid[2:] & valid[:-2]
-        near[[0, -1], :] = False
-        near[:, [0, -1]] = False
-        self.normals = n
-        self.depth = depth
-        # A pixel is usable where its neighbours are valid and no depth edge runs through it.
-        jump = np.zeros_like(valid)
-        jump[:, 1:-1] |= np.abs(depth[:, 2:] - depth[:, :-2]) > 15.0
-        jump[1:-1] |= np.abs(depth[2:] - depth[:-2]) > 15.0
-        self.valid = valid & near & ~jump
-        self.intrinsics = k
-        self.shape = (h, w)
-
-    def lookup(self, x: np.ndarray):
-        """Correspondences of camera points x (m, 3) on their own camera rays: the scan's depth
-        and normal interpolated bilinearly at the sub-pixel projection. Returns (ok, points,
-        normals); a point whose four neighbouring pixels are not all valid has no partner."""
-        k = self.intrinsics
-        z = np.maximum(x[:, 2], 1e-6)
-        u = k.fx * x[:, 0] / z + k.cx
-        v = k.fy * x[:, 1] / z + k.cy
-        h, w = self.shape
-        inside = (x[:, 2] > 0) & (u >= 0) & (u < w - 1) & (v >= 0) & (v < h - 1)
-        u0 = np.where(inside, np.floor(u), 0).astype(int)
-        v0 = np.where(inside, np.floor(v), 0).astype(int)
-        fu, fv = (u - u0)[:, None], (v - v0)[:, None]
-        ok = inside.copy()
-        depth = np.zeros(len(x))
-        normal = np.zeros((len(x), 3))
-        for du, dv, wt in ((0, 0, (1 - fu) * (1 - fv)), (1, 0, fu * (1 - fv)),
-                           (0, 1, (1 - fu) * fv), (1, 1, fu * fv)):
-            ok &= self.valid[v0 + dv, u0 + du]
-            depth += wt[:, 0] * self.depth[v0 + dv, u0 + du]
-            normal += wt * self.normals[v0 + dv, u0 + du]
-        normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
-        points = x / z[:, None] * depth[:, None]
-        return ok, points, normal
 
 
 class _State:
@@ -129,27 +97,33 @@ def gauss_newton_fit(problem: FitProblem, start: Pose, schedule: GaussNewtonSche
     k, e = problem.components, problem.n_expressions
     model = problem.model
     bounds = (0.0, 1.0) if model.expression_kind == "blendshape" else (-3.0, 3.0)
-    surface = _ScanSurface(problem)
+    surface = problem.surface
     state = _State(start.rotation, np.asarray(start.translation_mm, float), start.scale,
                    np.zeros(k), np.zeros(e))
     blocks = problem.shape_block if not e else np.concatenate(
         [problem.shape_block, problem.expression_block], axis=2)
     prior = np.concatenate([np.zeros(6), [1.0 / schedule.scale_sigma ** 2],
                             np.full(k + e, float(opts.prior_weight))])
-    cos_max = np.cos(np.radians(schedule.max_normal_angle_deg))
     iterations = 0
-    total = sum(it for _, _, it in schedule.levels)
+    total = sum(level.iterations for level in schedule.levels)
     info = {"iterations": 0, "levels": []}
-    for stride, max_dist, n_iter in schedule.levels:
-        subset = np.arange(0, len(problem.crop), stride)
+    tip_height = model.mean[model.nose_tip, 1]
+    occluded = np.zeros(surface.shape, bool)
+    for level in schedule.levels:
+        subset = np.arange(0, len(problem.crop), level.stride)
+        if level.max_height_mm is not None:
+            subset = subset[problem.mean[subset, 1] - tip_height <= level.max_height_mm]
         mu = 1e-3
-        visible = None
-        for _ in range(n_iter):
+        system = None
+        for step in range(level.iterations):
             x_all = _posed(problem, state, blocks)
-            if visible is None or iterations % 2 == 0:
-                visible = _visible(problem, x_all)
-            system = _linearise(problem, state, blocks, x_all, subset, visible, surface, max_dist,
-                                cos_max, schedule)
+            normals = problem.vertex_normals(x_all)
+            if step % schedule.visibility_every == 0:
+                visible = _visible(problem, x_all, normals, subset)
+                if schedule.occluder_mm:
+                    occluded = _occluders(problem, state, schedule)
+            system = _linearise(problem, state, blocks, x_all, normals, subset, visible, surface,
+                                surface.valid & ~occluded, level, schedule)
             if system is None:
                 break
             jtj, jtr, cost, n_used, scale, corr = system
@@ -163,7 +137,7 @@ def gauss_newton_fit(problem: FitProblem, start: Pose, schedule: GaussNewtonSche
                 damped = hessian + mu * np.diag(np.diag(hessian) + 1e-9)
                 delta = -np.linalg.solve(damped, grad)
                 trial = state.updated(delta, k, e, bounds)
-                trial_cost = _cost(problem, trial, blocks, corr, schedule, scale, prior)
+                trial_cost = _cost(problem, trial, blocks, corr, level, schedule, scale, prior)
                 if trial_cost <= cost:
                     state, accepted = trial, True
                     mu = max(mu / 3.0, 1e-7)
@@ -175,9 +149,10 @@ def gauss_newton_fit(problem: FitProblem, start: Pose, schedule: GaussNewtonSche
             if not accepted or (np.abs(delta[:3]).max() < 1e-5 and np.abs(delta[3:6]).max() < 1e-3
                                 and np.abs(delta[7:]).max() < 1e-3):
                 break
-        info["levels"].append({"stride": stride, "vertices_used": int(n_used) if system else 0,
+        info["levels"].append({"stride": level.stride, "vertices_used": int(n_used) if system else 0,
                                "robust_scale_mm": float(scale) if system else None})
     info["iterations"] = iterations
+    info["occluded_pixels"] = int(occluded.sum())
     return state.pose(), state.alpha, state.beta, info
 
 
@@ -189,114 +164,143 @@ def _minus_skew(q: np.ndarray) -> np.ndarray:
     return out
 
 
-def _posed(problem, state, blocks):
-    y = problem.mean + blocks @ np.concatenate([state.alpha, state.beta])
+def _posed(problem, state, blocks, vertices=slice(None)):
+    """Camera-frame crop vertices (or the given ones) of a state."""
+    y = problem.mean[vertices] + blocks[vertices] @ np.concatenate([state.alpha, state.beta])
     return state.s * y @ (state.rotation @ MODEL_TO_CAMERA).T + state.t
 
 
-def _visible(problem, x_all):
-    """Vertices that face the camera and are not hidden behind the model itself."""
-    n = vertex_normals(x_all, problem.triangles)
-    facing = np.sum(n * x_all, axis=1) < 0
-    hit = depth_along_rays(x_all, problem.triangles, x_all / x_all[:, 2:3])
-    return facing & (hit >= x_all[:, 2] - 2.0)
-
-
-def _residuals(problem, state, blocks, subset, visible, surface, max_dist, cos_max, x_all=None):
-    x_all = _posed(problem, state, blocks) if x_all is None else x_all
+def _visible(problem, x_all, normals, subset):
+    """Which of the subset's vertices face the camera and are not hidden behind the model."""
     x = x_all[subset]
-    ok, p, n = surface.lookup(x)
-    ok &= visible[subset]
+    facing = np.sum(normals[subset] * x, axis=1) < 0
+    hit = depth_along_rays(x_all, problem.triangles, x / x[:, 2:3])
+    return facing & (hit >= x[:, 2] - 2.0)
+
+
+def _occluders(problem, state, schedule):
+    """Scan pixels taken for something in front of the face (hair, a hand, a beard): those more
+    than occluder_mm nearer than the current model, in patches that survive a 3x3 opening (noise
+    does not), grown by occluder_grow_px to take in their thin edges, such as a hairline."""
+    from scipy.ndimage import binary_dilation, binary_opening
+
+    model_depth = problem.render(state.pose(), state.alpha, state.beta)
+    front = np.zeros(problem.scan.shape, bool)
+    front[problem.v, problem.u] = model_depth - problem.scan_depth > schedule.occluder_mm
+    front = binary_opening(front, np.ones((3, 3), bool))
+    if schedule.occluder_grow_px:
+        front = binary_dilation(front, iterations=schedule.occluder_grow_px)
+    return front
+
+
+def _residuals(x_all, normals, subset, visible, surface, usable, max_dist, cos_max):
+    x = x_all[subset]
+    ok, p, n = surface.lookup(x, usable)
+    ok &= visible
     d = x - p
     ok &= np.linalg.norm(d, axis=1) < max_dist
-    model_n = vertex_normals(x_all, problem.triangles)[subset]
-    ok &= np.sum(model_n * n, axis=1) > cos_max
+    ok &= np.sum(normals[subset] * n, axis=1) > cos_max
     r = np.sum(n * d, axis=1)
     return ok, x, p, n, d, r
 
 
-def _huber_weights(r, scale, k):
+def _robust_weights(r, scale, huber_k, occluder_k):
+    """IRLS weights of point-to-plane residuals r (scan minus model along the scan normal, so
+    r < 0 where the scan lies in front of the model). Huber behind; in front, where hair, a
+    hand or a beard can hide the skin, Tukey's biweight, which lets far occluders go entirely."""
     a = np.abs(r)
-    c = k * scale
-    return np.where(a <= c, 1.0, c / np.maximum(a, 1e-12))
+    c = huber_k * scale
+    w = np.where(a <= c, 1.0, c / np.maximum(a, 1e-12))
+    if occluder_k:
+        c_front = occluder_k * scale
+        front = r < 0
+        w[front] = np.clip(1.0 - (a[front] / c_front) ** 2, 0.0, None) ** 2
+    return w
 
 
-def _huber(r, scale, k):
+def _robust_cost(r, scale, huber_k, occluder_k):
+    """The loss whose IRLS weights `_robust_weights` gives, summed."""
     a = np.abs(r)
-    c = k * scale
-    return np.where(a <= c, 0.5 * a * a, c * (a - 0.5 * c))
+    c = huber_k * scale
+    rho = np.where(a <= c, 0.5 * a * a, c * (a - 0.5 * c))
+    if occluder_k:
+        c_front = occluder_k * scale
+        front = r < 0
+        u = np.minimum(a[front] / c_front, 1.0)
+        rho[front] = c_front ** 2 / 6.0 * (1.0 - (1.0 - u * u) ** 3)
+    return rho.sum()
 
 
-def _landmark_terms(problem, x_all, schedule):
+def _landmark_terms(problem, state, blocks, schedule):
     if not len(problem.landmark_index):
         return None
-    d = x_all[problem.landmark_index] - problem.landmark_targets
+    d = _posed(problem, state, blocks, problem.landmark_index) - problem.landmark_targets
     weight = problem.options.landmark_weight * schedule.landmark_vertex_weight
     return d, weight
 
 
-def _cost(problem, state, blocks, corr, schedule, scale, prior):
+def _cost(problem, state, blocks, corr, level, schedule, scale, prior):
     """The robust cost of a trial state on the correspondences of the last linearisation:
     Levenberg-Marquardt accepts a step only if it lowers this; re-association happens next turn."""
-    vertices, p, n = corr
-    x_all = _posed(problem, state, blocks)
-    d = x_all[vertices] - p
+    vertices, p, n, w = corr
+    d = _posed(problem, state, blocks, vertices) - p
     r = np.sum(n * d, axis=1)
     noise2 = schedule.noise_mm ** 2
-    data = (_huber(r, scale, schedule.huber_k).sum()
-            + 0.5 * schedule.point_to_point_weight ** 2 * np.sum(d ** 2)) / noise2
-    lm = _landmark_terms(problem, x_all, schedule)
+    data = (_robust_cost(r, scale, schedule.huber_k, level.occluder_k)
+            + 0.5 * schedule.point_to_point_weight ** 2 * np.sum(w * np.sum(d ** 2, axis=1))) / noise2
+    lm = _landmark_terms(problem, state, blocks, schedule)
     if lm is not None:
         data += 0.5 * lm[1] * np.sum(lm[0] ** 2) / noise2
     params = np.concatenate([state.alpha, state.beta])
     return data + 0.5 * (prior[7:] * params ** 2).sum() + 0.5 * prior[6] * (state.s - 1) ** 2
 
 
-def _linearise(problem, state, blocks, x_all, subset, visible, surface, max_dist, cos_max, schedule):
-    ok, x, p, n, d, r = _residuals(problem, state, blocks, subset, visible, surface, max_dist,
-                                   cos_max, x_all)
+def _point_jacobian(q, a_cam):
+    """d x / d(w, t, ds, coefficients) for camera points x = s R B y + t with q = x - t:
+    (m, 3, 7 + k + e). The rotation's block is d(w x q)/dw = -[q]x."""
+    j = np.zeros((len(q), 3, 7 + a_cam.shape[2]))
+    j[:, :, :3] = _minus_skew(q)
+    j[:, :, 3:6] = np.eye(3)
+    j[:, :, 6] = q
+    j[:, :, 7:] = a_cam
+    return j
+
+
+def _linearise(problem, state, blocks, x_all, normals, subset, visible, surface, usable, level,
+               schedule):
+    cos_max = np.cos(np.radians(schedule.max_normal_angle_deg))
+    ok, x, p, n, d, r = _residuals(x_all, normals, subset, visible, surface, usable,
+                                   level.max_distance_mm, cos_max)
     if ok.sum() < 50:
         return None
-    corr = (subset[ok], p[ok], n[ok])
     x, n, d, r = x[ok], n[ok], d[ok], r[ok]
     scale = max(1.4826 * np.median(np.abs(r - np.median(r))), 0.5 * schedule.noise_mm)
-    w = _huber_weights(r, scale, schedule.huber_k)
-    q = x - state.t
+    w = _robust_weights(r, scale, schedule.huber_k, level.occluder_k)
+    corr = (subset[ok], p[ok], n, w)
     linear = state.s * state.rotation @ MODEL_TO_CAMERA
-    a = blocks[subset[ok]]                       # (m, 3, k+e) model-frame basis rows
-    a_cam = np.einsum("ij,mjk->mik", linear, a)  # camera-frame derivative of x wrt coefficients
-    m = len(r)
-    # Point-to-plane rows: n . dx/dparams.
-    j_plane = np.empty((m, 7 + a.shape[2]))
-    j_plane[:, :3] = np.cross(q, n)
-    j_plane[:, 3:6] = n
-    j_plane[:, 6] = np.sum(n * q, axis=1)
-    j_plane[:, 7:] = np.einsum("mi,mik->mk", n, a_cam)
+    # Camera-frame derivative of each point with respect to everything, (m, 3, P).
+    j_pt = _point_jacobian(x - state.t, linear @ blocks[subset[ok]])
+    n_params = j_pt.shape[2]
+    # Point-to-plane rows are the normal's projection of the point rows.
+    j_plane = np.einsum("mi,mip->mp", n, j_pt)
     noise2 = schedule.noise_mm ** 2
-    jtj = (j_plane * w[:, None]).T @ j_plane / noise2
-    jtr = (j_plane * w[:, None]).T @ r / noise2
-    # Point-to-point rows, weak: they keep the fit from sliding along flat regions.
+    jw = j_plane * w[:, None]
+    jtj = jw.T @ j_plane / noise2
+    jtr = jw.T @ r / noise2
+    # Point-to-point rows, weak: they keep the fit from sliding along flat regions. The same
+    # weights as the plane rows, so an occluder rejected there is rejected here.
     wp = schedule.point_to_point_weight ** 2
-    j_pt = np.zeros((m, 3, 7 + a.shape[2]))
-    j_pt[:, :, :3] = _minus_skew(q)              # d(w x q)/dw = -[q]x
-    j_pt[:, :, 3:6] = np.eye(3)
-    j_pt[:, :, 6] = q
-    j_pt[:, :, 7:] = a_cam
-    jw = j_pt * w[:, None, None]
-    jtj += wp * np.einsum("mip,miq->pq", jw, j_pt) / noise2
-    jtr += wp * np.einsum("mip,mi->p", jw, d) / noise2
-    cost = (_huber(r, scale, schedule.huber_k).sum() + 0.5 * wp * np.sum(d ** 2)) / noise2
-    lm = _landmark_terms(problem, x_all, schedule)
+    jw_pt = (j_pt * w[:, None, None]).reshape(-1, n_params)
+    jtj += wp * jw_pt.T @ j_pt.reshape(-1, n_params) / noise2
+    jtr += wp * jw_pt.T @ d.ravel() / noise2
+    cost = (_robust_cost(r, scale, schedule.huber_k, level.occluder_k)
+            + 0.5 * wp * np.sum(w * np.sum(d ** 2, axis=1))) / noise2
+    lm = _landmark_terms(problem, state, blocks, schedule)
     if lm is not None:
         dl, weight = lm
         idx = problem.landmark_index
-        ql = x_all[idx] - state.t
-        jl = np.zeros((len(idx), 3, 7 + a.shape[2]))
-        jl[:, :, :3] = _minus_skew(ql)
-        jl[:, :, 3:6] = np.eye(3)
-        jl[:, :, 6] = ql
-        jl[:, :, 7:] = np.einsum("ij,mjk->mik", linear, blocks[idx])
-        jtj += weight * np.einsum("mip,miq->pq", jl, jl) / noise2
-        jtr += weight * np.einsum("mip,mi->p", jl, dl) / noise2
+        jl = _point_jacobian(x_all[idx] - state.t, linear @ blocks[idx]).reshape(-1, n_params)
+        jtj += weight * jl.T @ jl / noise2
+        jtr += weight * jl.T @ dl.ravel() / noise2
         cost += 0.5 * weight * np.sum(dl ** 2) / noise2
-    return jtj, jtr, cost, m, scale, corr
+    return jtj, jtr, cost, len(r), scale, corr

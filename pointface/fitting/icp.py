@@ -9,10 +9,10 @@ from ..pose import MODEL_TO_CAMERA, Pose
 from .problem import FitProblem
 
 # Point-to-plane ICP from coarse to fine correspondence distances (mm).
-ICP_DISTANCES_MM = (30.0, 15.0, 8.0)
-ICP_ITERATIONS = 30
-# Every third vertex of the crop is plenty for a rigid alignment and halves its time.
-ICP_VERTEX_STRIDE = 3
+ICP_DISTANCES_MM = (30.0, 12.0)
+ICP_ITERATIONS = 20
+# Every fourth vertex of the crop is plenty for a rigid alignment and halves its time.
+ICP_VERTEX_STRIDE = 4
 
 
 def initial_guess(problem: FitProblem) -> Pose:
@@ -29,9 +29,10 @@ def coarse_align(problem: FitProblem, start: Pose | None = None) -> tuple[Pose, 
     import open3d as o3d
 
     start = start or initial_guess(problem)
-    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(problem.scan.points()))
-    target.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
-    target.orient_normals_towards_camera_location(np.zeros(3))
+    # The scan's normals come from its pixel grid (no k-NN search), facing the camera already.
+    points, normals = problem.surface.point_cloud()
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    target.normals = o3d.utility.Vector3dVector(normals)
     # Source points in the camera's axes (B applied), so ICP's rigid transform is R and t.
     source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
         problem.mean[::ICP_VERTEX_STRIDE] @ MODEL_TO_CAMERA.T))

@@ -6,15 +6,19 @@ pixel (delta_r, eq. 5.1 with the depth band's range in place of 255 grey levels)
 """
 from __future__ import annotations
 
+from functools import cached_property
+
 import numpy as np
 
 from ..camera import backproject
 from ..depth import DepthMap
 from ..errors import InputError
+from ..mesh import VertexNormals
 from ..models import MorphableModel
 from ..pose import Pose
 from ..render import DepthRenderer
 from .result import FitOptions
+from .surface import ScanSurface
 
 
 class FitProblem:
@@ -31,6 +35,7 @@ class FitProblem:
         remap = -np.ones(model.n_vertices, dtype=np.int64)
         remap[crop] = np.arange(len(crop))
         self.triangles = remap[model.triangles[keep]].astype(np.int32)
+        self.vertex_normals = VertexNormals(self.triangles, len(crop))
         self.components = min(int(options.components), model.n_components)
         self.n_expressions = model.n_expressions if options.expression else 0
         self.mean = model.mean[crop]
@@ -44,6 +49,11 @@ class FitProblem:
         self.scan_depth = scan.depth_mm[v, u]
         self.renderer = DepthRenderer(scan.intrinsics, u, v)
         self.landmark_index, self.landmark_targets = self._landmarks(options.landmarks_px)
+
+    @cached_property
+    def surface(self) -> ScanSurface:
+        """The scan's points and normals, shared by the coarse ICP and Gauss-Newton."""
+        return ScanSurface(self.scan)
 
     def _landmarks(self, landmarks_px):
         if not landmarks_px:
