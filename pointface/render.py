@@ -12,6 +12,24 @@ def pixel_grid(intrinsics: Intrinsics, shape: tuple[int, int]) -> tuple[np.ndarr
     return u.ravel(), v.ravel()
 
 
+def mesh_scene(vertices_mm: np.ndarray, triangles: np.ndarray):
+    """An Open3D RaycastingScene of one mesh: build it once to cast several sets of rays."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices_mm, dtype=np.float32)),
+                        o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)))
+    return scene
+
+
+def camera_rays(directions: np.ndarray):
+    """Open3D rays from the camera centre along (n, 3) directions."""
+    import open3d as o3d
+
+    return o3d.core.Tensor(np.concatenate([np.zeros_like(directions), directions], axis=1)
+                           .astype(np.float32))
+
+
 class DepthRenderer:
     """Casts a fixed set of camera rays (one per pixel of interest) at posed meshes.
 
@@ -20,24 +38,16 @@ class DepthRenderer:
     """
 
     def __init__(self, intrinsics: Intrinsics, u: np.ndarray, v: np.ndarray):
-        import open3d as o3d
-
-        self._o3d = o3d
-        d = pixel_rays(intrinsics, u, v)
-        rays = np.concatenate([np.zeros_like(d), d], axis=1).astype(np.float32)
-        self._rays = o3d.core.Tensor(rays)
-        self.n_rays = len(rays)
-
-    def scene(self, vertices_mm: np.ndarray, triangles: np.ndarray):
-        o3d = self._o3d
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices_mm, dtype=np.float32)),
-                            o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)))
-        return scene
+        self._rays = camera_rays(pixel_rays(intrinsics, u, v))
+        self.n_rays = len(u)
 
     def render(self, vertices_mm: np.ndarray, triangles: np.ndarray, *, normals: bool = False):
         """Depth (n_rays,) mm, NaN on a miss; with normals=True also the hit normals (n_rays, 3)."""
-        hit = self.scene(vertices_mm, triangles).cast_rays(self._rays)
+        return self.render_scene(mesh_scene(vertices_mm, triangles), normals=normals)
+
+    def render_scene(self, scene, *, normals: bool = False):
+        """`render` of a scene built already (see `mesh_scene`)."""
+        hit = scene.cast_rays(self._rays)
         depth = hit["t_hit"].numpy().astype(np.float64)
         depth[~np.isfinite(depth)] = np.nan
         if normals:
@@ -53,13 +63,6 @@ def render_depth_image(vertices_mm: np.ndarray, triangles: np.ndarray, intrinsic
     return np.nan_to_num(depth, nan=0.0).reshape(shape)
 
 
-def depth_along_rays(vertices_mm: np.ndarray, triangles: np.ndarray, directions: np.ndarray
-                     ) -> np.ndarray:
-    """z of the first hit (mm, inf on a miss) along camera rays with z = 1 directions (n, 3)."""
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices_mm, dtype=np.float32)),
-                        o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)))
-    rays = np.concatenate([np.zeros_like(directions), directions], axis=1).astype(np.float32)
-    return scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
+def depth_along_rays(scene, directions: np.ndarray) -> np.ndarray:
+    """z of the first hit (mm, inf on a miss) in a scene along camera rays with z = 1 directions."""
+    return scene.cast_rays(camera_rays(directions))["t_hit"].numpy().astype(np.float64)

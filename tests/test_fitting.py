@@ -39,6 +39,53 @@ def test_gauss_newton_recovers_ict_shape(ict_model):
     assert _pose_error(result, truth) < 2.0
 
 
+def test_hair_pulls_nothing_out_of_shape(default_model):
+    """The same face and noise with and without 10 mm of hair over the forehead: the hair is
+    found as an occluder and the shape comes out nearly as well (before: 2.6 mm against 0.6)."""
+    rmse, occluded = [], []
+    for hair_mm in (0.0, 10.0):
+        face, truth = _scan(default_model, 31, hair_mm=hair_mm)
+        result = fit(face, default_model, FitOptions(components=20))
+        rmse.append(shape_rmse(default_model, result.shape_coefficients, truth["shape_coefficients"]))
+        occluded.append(result.convergence["occluded_pixels"])
+    assert rmse[1] <= 1.3 * rmse[0] + 0.1
+    assert occluded[0] < 100 < 1000 < occluded[1]
+
+
+def test_gauss_newton_gradient_matches_finite_differences(default_model):
+    """The analytic Jacobians (rotation on SO(3), translation, scale, shape basis) against central
+    differences of the robust cost on fixed correspondences, one-sided Tukey loss included."""
+    from pointface.fitting import gauss_newton as gn
+    from pointface.fitting.icp import coarse_align
+    from pointface.fitting.problem import FitProblem
+    from pointface.render import mesh_scene
+
+    face, _ = _scan(default_model, 21, hair_mm=10.0)
+    problem = FitProblem(face, default_model, FitOptions(components=5), 100.0)
+    pose, _ = coarse_align(problem)
+    alpha = np.random.default_rng(0).normal(0.0, 0.5, 5)
+    state = gn._State(pose.rotation, np.asarray(pose.translation_mm), 1.02, alpha, np.zeros(0))
+    x_all = gn._posed(problem, state, problem.shape_block)
+    normals = problem.vertex_normals(x_all)
+    subset = np.arange(0, len(problem.crop), 3)
+    visible = gn._visible(mesh_scene(x_all, problem.triangles), x_all[subset], normals[subset])
+    schedule, level = gn.GaussNewtonSchedule(), gn.Level(3, 15.0, 1, occluder_k=3.0)
+    _, jtr, cost, _, scale, corr = gn._linearise(
+        problem, state, problem.shape_block, x_all, normals, subset, visible, problem.surface,
+        problem.surface.valid, level, schedule)
+    no_prior = np.zeros(12)
+
+    def cost_at(delta):
+        trial = state.updated(delta, 5, 0, (-3.0, 3.0))
+        return gn._cost(problem, trial, problem.shape_block, corr, level, schedule, scale, no_prior)
+
+    assert cost_at(np.zeros(12)) == pytest.approx(cost)
+    steps = np.array([1e-6] * 3 + [1e-4] * 3 + [1e-6] + [1e-4] * 5)
+    numeric = [(cost_at(np.eye(12)[i] * h) - cost_at(-np.eye(12)[i] * h)) / (2 * h)
+               for i, h in enumerate(steps)]
+    np.testing.assert_allclose(jtr, numeric, rtol=2e-3, atol=1e-3 * np.abs(jtr).max())
+
+
 def test_coarse_alignment_holds_a_turned_face_under_hair(ict_model):
     """Yaw -19 deg and 10 mm of hair: plain point-to-plane ICP once leapt off this face."""
     from pointface.fitting.icp import coarse_align

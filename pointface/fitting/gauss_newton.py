@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..pose import MODEL_TO_CAMERA, Pose
-from ..render import depth_along_rays
+from ..render import depth_along_rays, mesh_scene
 from .problem import FitProblem
 
 
@@ -119,9 +119,10 @@ def gauss_newton_fit(problem: FitProblem, start: Pose, schedule: GaussNewtonSche
             x_all = _posed(problem, state, blocks)
             normals = problem.vertex_normals(x_all)
             if step % schedule.visibility_every == 0:
-                visible = _visible(problem, x_all, normals, subset)
+                scene = mesh_scene(x_all, problem.triangles)
+                visible = _visible(scene, x_all[subset], normals[subset])
                 if schedule.occluder_mm:
-                    occluded = _occluders(problem, state, schedule)
+                    occluded = _occluders(problem, scene, schedule)
             system = _linearise(problem, state, blocks, x_all, normals, subset, visible, surface,
                                 surface.valid & ~occluded, level, schedule)
             if system is None:
@@ -170,21 +171,21 @@ def _posed(problem, state, blocks, vertices=slice(None)):
     return state.s * y @ (state.rotation @ MODEL_TO_CAMERA).T + state.t
 
 
-def _visible(problem, x_all, normals, subset):
-    """Which of the subset's vertices face the camera and are not hidden behind the model."""
-    x = x_all[subset]
-    facing = np.sum(normals[subset] * x, axis=1) < 0
-    hit = depth_along_rays(x_all, problem.triangles, x / x[:, 2:3])
+def _visible(scene, x, normals):
+    """Which vertices x (with their normals) face the camera and are not hidden behind the model
+    (the scene of the posed model)."""
+    facing = np.sum(normals * x, axis=1) < 0
+    hit = depth_along_rays(scene, x / x[:, 2:3])
     return facing & (hit >= x[:, 2] - 2.0)
 
 
-def _occluders(problem, state, schedule):
+def _occluders(problem, scene, schedule):
     """Scan pixels taken for something in front of the face (hair, a hand, a beard): those more
     than occluder_mm nearer than the current model, in patches that survive a 3x3 opening (noise
     does not), grown by occluder_grow_px to take in their thin edges, such as a hairline."""
     from scipy.ndimage import binary_dilation, binary_opening
 
-    model_depth = problem.render(state.pose(), state.alpha, state.beta)
+    model_depth = problem.renderer.render_scene(scene)
     front = np.zeros(problem.scan.shape, bool)
     front[problem.v, problem.u] = model_depth - problem.scan_depth > schedule.occluder_mm
     front = binary_opening(front, np.ones((3, 3), bool))
