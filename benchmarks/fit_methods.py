@@ -109,11 +109,32 @@ def main():
     for r in table.itertuples():
         lines.append(f"| {r.model} | {r.method} | {r.components} | {r.delta_r:.2f} | {r.mean_face_delta_r:.2f} | "
                      f"{r.shape_rmse:.2f} ({r.rmse_no_hair:.2f} / {r.rmse_hair:.2f}) | {r.mean_face_rmse:.2f} | {r.fit_s:.2f} |")
+    lines += ["", "Gauss-Newton (20 components) against the search methods, same scans:", ""]
+    lines += _comparison(table)
     lines += ["", f"`pointface fit scan.png` start to finish (default model, gauss-newton): "
               f"median {cmd_s:.2f} s over 3 runs.", "",
               "![shape RMSE against fit time](benchmarks/rmse_vs_time.png)"]
     write_section("fit-methods", "\n".join(lines))
     print("\n".join(lines))
+
+
+def _comparison(table):
+    """Per model: the hair penalty of Gauss-Newton and its speed-up over the search with the
+    lowest RMSE and over the fastest search."""
+    out = []
+    for model, part in table.groupby("model", sort=False):
+        gn = part[(part.method == "gauss-newton") & (part.components == 20)].iloc[0]
+        searches = part[part.method != "gauss-newton"]
+        if searches.empty:
+            continue
+        best = searches.loc[searches.shape_rmse.idxmin()]
+        fastest = searches.loc[searches.fit_s.idxmin()]
+        penalty = 100.0 * (gn.rmse_hair / gn.rmse_no_hair - 1.0)
+        out.append(f"- {model}: hair scans {penalty:+.0f} % RMSE against the others; "
+                   f"{best.fit_s / gn.fit_s:.0f}x faster than the most accurate search "
+                   f"({best.method}, {best.shape_rmse:.2f} mm against {gn.shape_rmse:.2f} mm), "
+                   f"{fastest.fit_s / gn.fit_s:.0f}x faster than the fastest ({fastest.method}).")
+    return out
 
 
 def _plot(table):

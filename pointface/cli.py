@@ -263,6 +263,10 @@ def _print_fit(result):
                f"{100 * m['coverage']:.0f} % of {m['pixels']} pixels")
     if "landmark_error_mm" in m:
         click.echo(f"landmarks   mean distance {m['landmark_error_mm']:.2f} mm")
+    occluded = result.convergence.get("occluded_pixels")
+    if occluded:
+        click.echo(f"occluders   {occluded} pixels in front of the face (hair, hands) left out of "
+                   "the fit, still counted in delta_r")
 
 
 @cli.command(context_settings=CONTEXT)

@@ -41,6 +41,15 @@ def test_synth_then_fit_writes_everything(runner, tmp_path):
     assert (tmp_path / "fit.png").read_bytes()[:4] == b"\x89PNG"
 
 
+def test_fit_reports_hair_left_out(runner, tmp_path):
+    scan = tmp_path / "scan.png"
+    assert runner.invoke(cli, ["synth", str(scan), "--seed", "3", "--hair-mm", "12"]).exit_code == 0
+    out = runner.invoke(cli, ["fit", str(scan), "--json", str(tmp_path / "fit.json")])
+    assert out.exit_code == 0, out.output
+    assert "occluders" in out.output
+    assert json.loads((tmp_path / "fit.json").read_text())["convergence"]["occluded_pixels"] > 500
+
+
 @pytest.mark.parametrize("make, message", [
     (lambda p: None, "file not found"),
     (lambda p: write_png(p, np.zeros((480, 640), np.uint8)), "8-bit"),

@@ -9,7 +9,7 @@ from ..pose import MODEL_TO_CAMERA, Pose
 from .problem import FitProblem
 
 # Point-to-plane ICP from coarse to fine correspondence distances (mm).
-ICP_DISTANCES_MM = (30.0, 12.0)
+ICP_DISTANCES_MM = (30.0, 15.0, 8.0)
 ICP_ITERATIONS = 20
 # Every fourth vertex of the crop is plenty for a rigid alignment and halves its time.
 ICP_VERTEX_STRIDE = 4
