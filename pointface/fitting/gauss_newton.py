@@ -51,8 +51,8 @@ class GaussNewtonSchedule:
     """The levels and the constants of the loss. Tuned on synthetic Kinect v1 scans of ICT and
     default-model faces with and without hair (benchmarks/fit_methods.py)."""
 
-    levels: tuple = (Level(4, 15.0, 8, occluder_k=3.0, max_height_mm=35.0),  # below the brows
-                     Level(1, 5.0, 6))
+    levels: tuple = (Level(4, 15.0, 6, occluder_k=3.0, max_height_mm=35.0),  # below the brows
+                     Level(1, 5.0, 5))
     noise_mm: float = 1.5          # the sensor's noise: the unit in which residuals are weighed
     point_to_point_weight: float = 0.1
     max_normal_angle_deg: float = 60.0

@@ -11,7 +11,10 @@ from .problem import FitProblem
 # Point-to-plane ICP from coarse to fine correspondence distances (mm).
 ICP_DISTANCES_MM = (30.0, 15.0, 8.0)
 ICP_ITERATIONS = 20
-# Every fourth vertex of the crop is plenty for a rigid alignment and halves its time.
+# Stop a stage once fitness and inlier RMSE change by less than this (relative): a micrometre at
+# the ~2 mm inlier RMSE of a face, and Gauss-Newton or the search refine the pose anyway.
+ICP_RELATIVE_CHANGE = 1e-3
+# Every fourth vertex of the crop is plenty for a rigid alignment, at a fraction of the time.
 ICP_VERTEX_STRIDE = 4
 
 
@@ -48,7 +51,8 @@ def coarse_align(problem: FitProblem, start: Pose | None = None) -> tuple[Pose, 
             registration.TukeyLoss(k=distance / 2))
         result = registration.registration_icp(
             source, target, distance, transform, estimation,
-            registration.ICPConvergenceCriteria(max_iteration=ICP_ITERATIONS))
+            registration.ICPConvergenceCriteria(ICP_RELATIVE_CHANGE, ICP_RELATIVE_CHANGE,
+                                                ICP_ITERATIONS))
         transform = np.asarray(result.transformation)
     pose = Pose.from_rotation(transform[:3, :3], transform[:3, 3], 1.0)
     return pose, {"icp_fitness": float(result.fitness), "icp_inlier_rmse_mm": float(result.inlier_rmse)}
