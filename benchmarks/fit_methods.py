@@ -80,7 +80,12 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scans", type=int, default=10)
     parser.add_argument("--quick", action="store_true", help="gauss-newton only")
+    parser.add_argument("--plot-only", action="store_true",
+                        help="redraw the plot from benchmarks/out/fit_methods.csv, fit nothing")
     args = parser.parse_args()
+    if args.plot_only:
+        _plot(_summary(pd.read_csv(ROOT / "benchmarks" / "out" / "fit_methods.csv")))
+        return
     runs = RUNS[:2] if args.quick else RUNS
     frames = [run("default", load_model("default"), args.scans, runs)]
     ict = SHARED / "models" / "ict-facekit" / "FaceXModel"
@@ -89,13 +94,7 @@ def main():
     df = pd.concat(frames)
     (ROOT / "benchmarks" / "out").mkdir(exist_ok=True)
     df.to_csv(ROOT / "benchmarks" / "out" / "fit_methods.csv", index=False)
-    table = (df.groupby(["model", "method", "components"], sort=False)
-             .agg(delta_r=("delta_r_percent", "median"), mean_face_delta_r=("mean_face_delta_r_percent", "median"),
-                  shape_rmse=("shape_rmse_mm", "median"), mean_face_rmse=("mean_face_rmse_mm", "median"),
-                  fit_s=("fit_s", "median")).reset_index())
-    hair = (df.groupby(["model", "method", "components", "hair"], sort=False)["shape_rmse_mm"].median()
-            .unstack("hair").reset_index().rename(columns={False: "rmse_no_hair", True: "rmse_hair"}))
-    table = table.merge(hair, on=["model", "method", "components"])
+    table = _summary(df)
     cmd_s = command_seconds()
     _plot(table)
     lines = [f"## Fitting methods ({args.scans} synthetic Kinect v1 scans per model)", "",
@@ -118,6 +117,17 @@ def main():
     print("\n".join(lines))
 
 
+def _summary(df):
+    """Medians per model, method and components, with the RMSE split by hair."""
+    table = (df.groupby(["model", "method", "components"], sort=False)
+             .agg(delta_r=("delta_r_percent", "median"), mean_face_delta_r=("mean_face_delta_r_percent", "median"),
+                  shape_rmse=("shape_rmse_mm", "median"), mean_face_rmse=("mean_face_rmse_mm", "median"),
+                  fit_s=("fit_s", "median")).reset_index())
+    hair = (df.groupby(["model", "method", "components", "hair"], sort=False)["shape_rmse_mm"].median()
+            .unstack("hair").reset_index().rename(columns={False: "rmse_no_hair", True: "rmse_hair"}))
+    return table.merge(hair, on=["model", "method", "components"])
+
+
 def _comparison(table):
     """Per model: the hair penalty of Gauss-Newton and its speed-up over the search with the
     lowest RMSE and over the fastest search."""
@@ -138,18 +148,24 @@ def _comparison(table):
 
 
 def _plot(table):
+    """Median RMSE against median fit time: colour = method and components, marker = model."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for (model, marker) in (("default", "o"), ("ICT", "s")):
-        part = table[table.model == model]
-        for r in part.itertuples():
-            ax.scatter(r.fit_s, r.shape_rmse, marker=marker)
-            ax.annotate(f"{r.method} k={r.components} ({model})", (r.fit_s, r.shape_rmse), fontsize=7,
-                        xytext=(4, 2), textcoords="offset points")
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    runs = list(dict.fromkeys(zip(table.method, table.components)))
+    colours = dict(zip(runs, plt.cm.tab10.colors))
+    for model, marker in (("default", "o"), ("ICT", "s")):
+        for r in table[table.model == model].itertuples():
+            ax.scatter(r.fit_s, r.shape_rmse, marker=marker, s=50,
+                       color=colours[(r.method, r.components)], edgecolor="black", linewidth=0.5)
+    handles = [plt.Line2D([], [], linestyle="", marker="o", color=c, label=f"{m} k={k}")
+               for (m, k), c in colours.items()]
+    handles += [plt.Line2D([], [], linestyle="", marker=mk, color="white", markeredgecolor="black",
+                           label=f"{name} model") for name, mk in (("default", "o"), ("ICT", "s"))]
+    ax.legend(handles=handles, fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5))
     ax.set_xscale("log")
     ax.set_xlabel("median fit time (s, log)")
     ax.set_ylabel("median inner-face shape RMSE (mm)")
