@@ -46,7 +46,8 @@ def _fit_options(f):
                      help="kinect-v1 (default), kinect-v2, FX,FY,CX,CY or a JSON file with fx, fy, "
                           "cx, cy. A scan.intrinsics.json beside scan.png is used automatically."),
         click.option("--method", type=click.Choice(METHODS), default=None,
-                     help="gauss-newton: dense least squares (default, fastest and most accurate); "
+                     help="gauss-newton: dense least squares (default, fastest and most accurate; hair "
+                          "and other occluders in front of the face are left out); "
                           "crs2, isres, mlsl: nlopt global searches; anneal: simulated annealing. "
                           "The searches end with a COBYLA polish."),
         click.option("--components", type=click.IntRange(0, 1000), default=None,

@@ -206,9 +206,10 @@ def _residuals(x_all, normals, subset, visible, surface, usable, max_dist, cos_m
 
 
 def _robust_weights(r, scale, huber_k, occluder_k):
-    """IRLS weights of point-to-plane residuals r (scan minus model along the scan normal, so
-    r < 0 where the scan lies in front of the model). Huber behind; in front, where hair, a
-    hand or a beard can hide the skin, Tukey's biweight, which lets far occluders go entirely."""
+    """IRLS weights of point-to-plane residuals r = n . (model - scan), n the scan's normal
+    toward the camera, so r < 0 where the scan lies in front of the model. Huber behind; in
+    front, where hair, a hand or a beard can hide the skin, Tukey's biweight (occluder_k > 0),
+    which lets far occluders go entirely."""
     a = np.abs(r)
     c = huber_k * scale
     w = np.where(a <= c, 1.0, c / np.maximum(a, 1e-12))
