@@ -11,7 +11,7 @@ from .problem import FitProblem
 # Point-to-plane ICP from coarse to fine correspondence distances (mm).
 ICP_DISTANCES_MM = (30.0, 15.0, 8.0)
 ICP_ITERATIONS = 20
-# Stop a stage once fitness and inlier RMSE change by less than this (relative): a micrometre at
+# Stop a stage once fitness and inlier RMSE change by less than this (relative): micrometres at
 # the ~2 mm inlier RMSE of a face, and Gauss-Newton or the search refine the pose anyway.
 ICP_RELATIVE_CHANGE = 1e-3
 # Every fourth vertex of the crop is plenty for a rigid alignment, at a fraction of the time.
