@@ -60,7 +60,7 @@ def latency(people=1000, scans=7, k=20, classifiers=("min-distance", "weighted")
 
 
 def main():
-    lines = [f"## Recognition (thesis protocol, 9 synthetic people x 12 scans)", "",
+    lines = ["## Recognition (thesis protocol, 9 synthetic people x 12 scans)", "",
              f"Machine: {machine()}. Script: `benchmarks/recognition.py`. Fitting: gauss-newton, "
              "20 components. First 7 scans of people 1-8 enrolled, their other 5 identified "
              "(40 probes), person 9 never enrolled (12 probes). Threshold: leave-one-out on the "

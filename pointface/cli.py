@@ -6,7 +6,6 @@ so that `pointface --help` answers at once.
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
 

@@ -4,7 +4,7 @@ import scipy.io
 
 from pointface.camera import KINECT_V1, backproject
 from pointface.depth import (DepthMap, Preprocessing, check_depth_map, crop_roi, depth_band,
-                             face_region, load_depth, preprocess)
+                             load_depth, preprocess)
 from pointface.errors import InputError
 
 from conftest import write_png

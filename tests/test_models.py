@@ -9,7 +9,7 @@ from pointface.errors import ModelError
 from pointface.models import load_model
 from pointface.models.base import MorphableModel
 
-from conftest import ICT, STATISMO
+from conftest import STATISMO
 
 
 def _orthonormal(m: MorphableModel, atol=1e-4):

@@ -1,5 +1,4 @@
 import json
-import sqlite3
 import threading
 
 import numpy as np
