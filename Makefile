@@ -23,9 +23,10 @@ test: $(VENV)/.installed
 demo: $(VENV)/.installed
 	@sh scripts/ensure-system-deps.sh
 	@mkdir -p $(DEMO)
+	$(VENV)/bin/pointface fit data/kinect2-faces/person01_07.png --json $(DEMO)/real.json --plot $(DEMO)/real.png
 	$(VENV)/bin/pointface synth $(DEMO)/scan.png --seed 7
 	$(VENV)/bin/pointface fit $(DEMO)/scan.png --json $(DEMO)/fit.json --mesh $(DEMO)/fit.ply --plot $(DEMO)/fit.png
-	@echo "demo: wrote $(DEMO)/scan.png, fit.json, fit.ply and the residual plot fit.png"
+	@echo "demo: fitted a real Kinect v2 frame (real.json, real.png) and a synthetic scan (scan.png, fit.json, fit.ply, fit.png) in $(DEMO)/"
 
 bench: $(VENV)/.installed
 	$(PY) benchmarks/fit_methods.py

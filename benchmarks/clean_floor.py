@@ -22,7 +22,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scans", type=int, default=5)
     args = parser.parse_args()
-    models = [("default", load_model("default"))]
+    models = [("default", load_model("procedural"))]
     if (SHARED / "models/ict-facekit/FaceXModel").exists():
         models.append(("ICT", load_model(SHARED / "models/ict-facekit/FaceXModel")))
     lines = ["## delta_r on noise-free renders", "", f"Machine: {machine()}. Script: "

@@ -87,7 +87,7 @@ def main():
         _plot(_summary(pd.read_csv(ROOT / "benchmarks" / "out" / "fit_methods.csv")))
         return
     runs = RUNS[:2] if args.quick else RUNS
-    frames = [run("default", load_model("default"), args.scans, runs)]
+    frames = [run("default", load_model("procedural"), args.scans, runs)]
     ict = SHARED / "models" / "ict-facekit" / "FaceXModel"
     if ict.exists():
         frames.append(run("ICT", load_model(ict), args.scans, runs))

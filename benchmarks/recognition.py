@@ -65,7 +65,7 @@ def main():
              "20 components. First 7 scans of people 1-8 enrolled, their other 5 identified "
              "(40 probes), person 9 never enrolled (12 probes). Threshold: leave-one-out on the "
              "enrolled scans, 5 % target false rejection.", ""]
-    cases = [("default", load_model("default"), 0.0)]
+    cases = [("default", load_model("procedural"), 0.0)]
     ict = SHARED / "models" / "ict-facekit" / "FaceXModel"
     if ict.exists():
         cases.append(("ICT, hair 10 mm on every 2nd scan", load_model(ict), 10.0))

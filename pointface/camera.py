@@ -79,13 +79,14 @@ def sidecar_path(scan_path: Path) -> Path:
     return scan_path.with_name(scan_path.stem + ".intrinsics.json")
 
 
-def resolve_intrinsics(option: str | None, scan_path: Path | None) -> Intrinsics:
-    """The explicit option, else the scan's sidecar file, else the Kinect v1 preset."""
+def resolve_intrinsics(option: str | None, scan_path: Path | None) -> tuple[Intrinsics, str]:
+    """The explicit option, else the scan's sidecar file, else the Kinect v1 preset; with where
+    they came from ("--intrinsics kinect-v2", "sidecar scan.intrinsics.json", "preset kinect-v1")."""
     if option:
-        return parse_intrinsics(option)
+        return parse_intrinsics(option), f"--intrinsics {option}"
     if scan_path is not None and sidecar_path(scan_path).exists():
-        return load_intrinsics_json(sidecar_path(scan_path))
-    return KINECT_V1
+        return load_intrinsics_json(sidecar_path(scan_path)), f"sidecar {sidecar_path(scan_path)}"
+    return KINECT_V1, "preset kinect-v1 (default)"
 
 
 def _checked(k: Intrinsics, source: str) -> Intrinsics:

@@ -12,20 +12,24 @@ from pathlib import Path
 import click
 
 from . import __version__
-from .errors import GalleryError, PointfaceError
+from .errors import EXIT_BAD_INPUT, EXIT_FIT_FAILED, FitFailed, GalleryError, PointfaceError
 
 CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 
 
 class PointfaceGroup(click.Group):
-    """Turns a PointfaceError anywhere below into one line on stderr and exit status 2."""
+    """Turns a PointfaceError anywhere below into one line on stderr and exit status 2 (bad
+    input), or 3 when the input was fine but no face was found or fitted (FitFailed)."""
 
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)
+        except FitFailed as exc:
+            click.echo(f"pointface: {exc}", err=True)
+            ctx.exit(EXIT_FIT_FAILED)
         except PointfaceError as exc:
             click.echo(f"pointface: error: {exc}", err=True)
-            ctx.exit(2)
+            ctx.exit(EXIT_BAD_INPUT)
 
 
 # ---- options shared by fit, enrol and identify ------------------------------------------------
@@ -53,14 +57,17 @@ def _fit_options(f):
                      help="Shape components to fit, the first N (default 10 for the searches, "
                           "20 for gauss-newton)."),
         click.option("--near", type=float, default=None, metavar="MM",
-                     help="Near end of the depth band (default 700 mm, as in the thesis)."),
+                     help="Keep only depth beyond this (a fixed band; default: none, the head is "
+                          "found at any range)."),
         click.option("--far", type=float, default=None, metavar="MM",
-                     help="Far end of the depth band (default 800 mm)."),
-        click.option("--band", type=click.Choice(["fixed", "auto"]), default="fixed",
-                     help="auto: place the band around the nearest surface instead."),
+                     help="Keep only depth up to this."),
+        click.option("--band", type=click.Choice(["auto", "fixed"]), default="auto",
+                     show_default=True,
+                     help="auto: find the head at any range; fixed: the thesis's 700-800 mm band "
+                          "(or --near/--far)."),
         click.option("--roi", metavar="X,Y,W,H", default=None,
-                     help="Face rectangle in pixels, like MATLAB's imcrop (default: automatic, "
-                          "a sphere around the nose tip)."),
+                     help="Look for the face only inside this rectangle (pixels, like MATLAB's "
+                          "imcrop; default: the whole frame)."),
         click.option("--median", type=click.IntRange(0, 15), default=0, metavar="PX",
                      help="Median-filter the depth with this window (0 = off)."),
         click.option("--seed", type=int, default=0, help="Seed of the search methods."),
@@ -83,12 +90,12 @@ def _parse_roi(text):
 
 
 def _preprocessing(near, far, band, roi, median):
-    from .depth import Preprocessing
+    from .depth import THESIS_BAND_MM, Preprocessing
 
-    if band == "auto":
-        return Preprocessing(near_mm=near, far_mm=far, roi=_parse_roi(roi), median_px=median)
-    return Preprocessing(near_mm=700.0 if near is None else near, far_mm=800.0 if far is None else far,
-                         roi=_parse_roi(roi), median_px=median)
+    if band == "fixed":
+        near = THESIS_BAND_MM[0] if near is None else near
+        far = THESIS_BAND_MM[1] if far is None else far
+    return Preprocessing(near_mm=near, far_mm=far, roi=_parse_roi(roi), median_px=median)
 
 
 def _fit_settings(method, components, seed, **extra):
@@ -128,9 +135,12 @@ class Progress:
 
 
 def _write_json(path, data) -> None:
+    """Strict JSON (NaN and infinities become null), written atomically."""
+    from .fitting.result import finite
+
     path = Path(path)
     tmp = path.with_name(path.name + ".part")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    tmp.write_text(json.dumps(finite(data), indent=2, allow_nan=False) + "\n")
     tmp.replace(path)
 
 
@@ -180,23 +190,33 @@ def cli():
               help="Write the fitted instance as PLY (camera frame, mm).")
 @click.option("--plot", type=click.Path(dir_okay=False, path_type=Path),
               help="Write a PNG: scan | fitted depth | residual heat map (mm).")
+@click.option("--keep-failed", is_flag=True,
+              help="Write --json/--mesh/--plot even when no face was found or the fit is "
+                   "implausible (the exit status is still 3).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars and no summary.")
 def fit(scan, model_path, intrinsics, method, components, near, far, band, roi, median, seed,
-        expression, landmarks, landmark_weight, evaluations, json_path, mesh, plot, quiet):
-    """Fit the morphable model to one depth map.
+        expression, landmarks, landmark_weight, evaluations, json_path, mesh, plot, keep_failed,
+        quiet):
+    """Find the face on one depth map and fit the morphable model to it.
 
-    The scan is cropped to the depth band and the face (or --roi), the cropped mean face is
-    aligned to its point cloud by ICP, then pose and shape are optimised by --method. The
-    summary gives the pose, the first coefficients and the thesis's errors: the relative
-    error per pixel (delta_r, % of the band's depth range), the mean absolute and RMS depth
-    error in mm.
+    The face is found on the whole frame (a person with torso, chair and walls, or a tight
+    crop): nose-tip candidates on smooth surfaces are each tried with several start rotations
+    by aligning the mean face, and the best verified one is kept. The mean face is then
+    aligned by ICP and pose and shape are optimised by --method. The summary gives the status,
+    the camera used, the pose, the first coefficients and the thesis's errors: the relative
+    error per pixel (delta_r, % of the depth range), the mean absolute and RMS depth error.
+
+    \b
+    Exit status: 0 fitted; 2 bad input (one line naming the file); 3 no face found or no
+    plausible fit (the reasons are printed; nothing is written unless --keep-failed).
 
     \b
     Examples:
-      pointface fit scan.png
+      pointface fit data/kinect2/person01_00.png
       pointface fit scan.png --model 01_MorphableModel.mat --components 10 \\
           --json fit.json --mesh fit.ply --plot fit.png
       pointface fit scan.npy --method crs2 --seed 3 --intrinsics 525,525,319.5,239.5
+      pointface fit scan.png --band fixed            the thesis's 700-800 mm band
     """
     import time
 
@@ -206,7 +226,7 @@ def fit(scan, model_path, intrinsics, method, components, near, far, band, roi, 
     from .pipeline import fit_file, load_landmarks
 
     _check_writable(json_path if str(json_path) != "-" else None, mesh, plot)
-    k = resolve_intrinsics(intrinsics, scan)
+    k, k_source = resolve_intrinsics(intrinsics, scan)
     model = load_model(model_path)
     points = load_landmarks(landmarks) if landmarks else None
     settings = _fit_settings(method, components, seed, expression=expression,
@@ -214,45 +234,58 @@ def fit(scan, model_path, intrinsics, method, components, near, far, band, roi, 
                              landmark_weight=landmark_weight)
     progress = Progress(quiet)
     try:
-        result, face = fit_file(scan, model, settings, intrinsics=k,
+        result, face = fit_file(scan, model, settings, intrinsics=k, intrinsics_source=k_source,
                                 preprocessing=_preprocessing(near, far, band, roi, median),
                                 progress=progress)
     finally:
         progress.close()
     from dataclasses import replace
 
+    from .fitting.result import finite
+
     result = replace(result, timings={**result.timings, "total_s": time.perf_counter() - start})
-    data = result.to_dict()
-    if mesh:
-        from .fitting import fitted_mesh
-        from .mesh import write_ply
+    if result.ok or keep_failed:
+        if mesh and face is not None:
+            from .fitting import fitted_mesh
+            from .mesh import write_ply
 
-        write_ply(mesh, *fitted_mesh(result, model))
-    if plot:
-        from .fitting import fitted_depth
-        from .plots import fit_figure
+            write_ply(mesh, *fitted_mesh(result, model))
+        if plot and face is not None:
+            from .fitting import fitted_depth
+            from .plots import fit_figure
 
-        m = result.metrics
-        fit_figure(face.depth_mm, fitted_depth(face, model, result), plot,
-                   title=f"{Path(scan).name}: {result.method}, delta_r "
-                         f"{m['relative_error_percent']:.2f} %, RMSE {m['rmse_mm']:.2f} mm")
-    if json_path:
-        if str(json_path) == "-":
-            click.echo(json.dumps(data, indent=2))
-            return
-        _write_json(json_path, data)
-    if not quiet:
+            m = result.metrics
+            fit_figure(face.depth_mm, fitted_depth(face, model, result), plot,
+                       title=f"{Path(scan).name}: {result.method}, delta_r "
+                             f"{m['relative_error_percent']:.2f} %, RMSE {m['rmse_mm']:.2f} mm")
+        if json_path:
+            if str(json_path) == "-":
+                click.echo(json.dumps(finite(result.to_dict()), indent=2, allow_nan=False))
+            else:
+                _write_json(json_path, result.to_dict())
+    if not quiet and str(json_path) != "-":
         _print_fit(result)
+    result.raise_for_status()
 
 
 def _print_fit(result):
+    click.echo(f"scan        {result.scan}")
+    click.echo(f"status      {result.status}" + (f": {'; '.join(result.reasons)}" if result.reasons else ""))
+    cam = result.camera
+    click.echo(f"camera      fx {cam.get('fx', 0):.1f}, fy {cam.get('fy', 0):.1f}, cx {cam.get('cx', 0):.1f}, "
+               f"cy {cam.get('cy', 0):.1f} ({cam.get('source', 'given')})")
+    click.echo(f"model       {result.model_name} ({result.model_fingerprint})")
+    if not result.metrics:
+        return
     m, p = result.metrics, result.pose
     rot = ", ".join(f"{a:+.1f}" for a in p.rotation_deg)
     tr = ", ".join(f"{t:.1f}" for t in p.translation_mm)
     coeffs = " ".join(f"{a:+.2f}" for a in result.shape_coefficients[:10])
     more = " ..." if len(result.shape_coefficients) > 10 else ""
-    click.echo(f"scan        {result.scan}")
-    click.echo(f"model       {result.model_name} ({result.model_fingerprint})")
+    region = result.localisation.get("face_region_px")
+    if region:
+        click.echo(f"face        region x={region[0]},y={region[1]},w={region[2]},h={region[3]} px, "
+                   f"{result.localisation.get('candidates', 0)} nose candidates")
     click.echo(f"method      {result.method}, {len(result.shape_coefficients)} components, "
                f"fit {result.timings['fit_s']:.2f} s (total {result.timings.get('total_s', 0):.2f} s)")
     click.echo(f"pose        rotation ({rot}) deg, translation ({tr}) mm, scale {p.scale:.3f}")
@@ -261,6 +294,11 @@ def _print_fit(result):
                f"{result.initial_metrics['relative_error_percent']:.2f} %), mean |d| "
                f"{m['mean_abs_mm']:.2f} mm, RMSE {m['rmse_mm']:.2f} mm, coverage "
                f"{100 * m['coverage']:.0f} % of {m['pixels']} pixels")
+    c = result.checks
+    if c.get("robust_residual_mm") is not None:
+        click.echo(f"checks      {100 * c['inlier_share']:.0f} % of the face on the scan, robust "
+                   f"residual {c['robust_residual_mm']:.2f} mm, face/smooth {c['face_to_smooth']:.2f}, "
+                   f"ICP fitness {c['icp_fitness']:.2f}")
     if "landmark_error_mm" in m:
         click.echo(f"landmarks   mean distance {m['landmark_error_mm']:.2f} mm")
     occluded = result.convergence.get("occluded_pixels")
@@ -401,8 +439,9 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
           roi, median, seed, workers, quiet):
     """Fit each scan and store the fits under PERSON in the gallery.
 
-    Enrolment is all or nothing for the scans that fit: a scan that fails to fit is reported
-    and skipped, the others are stored in one transaction. Enrolling the same file twice for a
+    Enrolment is all or nothing for the scans that fit: a scan that cannot be read is skipped,
+    a scan without a plausible face is refused (both named on stderr), the others are stored
+    in one transaction. Nothing stored: exit 2 (unreadable) or 3 (no face). Enrolling the same file twice for a
     person changes nothing and says so. The first enrolment fixes the gallery's model, method
     and components; later calls use them unless told otherwise (another model is refused).
 
@@ -441,16 +480,21 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
     finally:
         if bar:
             bar.close()
-    good = []
+    from .fitting.result import describe_failure
+
+    good, refused = [], 0
     for path, result, error in results:
         if error:
             click.echo(f"pointface: skipped {path}: {error}", err=True)
+        elif not result.ok:
+            click.echo(f"pointface: refused {path}: {describe_failure(result)}", err=True)
+            refused += 1
         else:
             good.append((path, shas[path], result))
     if not good:
         if todo:
             click.echo(f"pointface: error: no scan of {person} could be fitted; gallery unchanged", err=True)
-            sys.exit(2)
+            sys.exit(EXIT_FIT_FAILED if refused else EXIT_BAD_INPUT)
         return
     record = {"model_path": str(model_path or "default"), "model_fingerprint": model.fingerprint,
               "method": settings.method, "components": settings.components}
@@ -483,7 +527,8 @@ def identify(probes, db_path, model_path, intrinsics, method, components, near, 
 
     Each probe is fitted with the gallery's model, method and components; its identity
     coefficients (never the pose) are classified. One line per probe: the person (or unknown),
-    the score and the runner-up. A probe that cannot be fitted is reported and skipped.
+    the score and the runner-up. A probe without a plausible face answers "no face", never a
+    person; one that cannot be read is reported and skipped.
 
     \b
     Examples:
@@ -506,15 +551,23 @@ def identify(probes, db_path, model_path, intrinsics, method, components, near, 
     k = clf.n_features_in_  # the gallery's coefficient count
     results = fit_many(probes, model_path or "default", settings, intrinsics_spec=intrinsics,
                        preprocessing=_preprocessing(near, far, band, roi, median), workers=workers)
+    from .fitting.result import describe_failure
+
     out, failed = [], 0
     for path, result, error in results:
         if error:
             click.echo(f"pointface: skipped {path}: {error}", err=True)
             failed += 1
             continue
+        if not result.ok:  # never a person for a scan without a plausible face
+            out.append({"scan": path, "person": None, "status": result.status,
+                        "reasons": list(result.reasons), "fit": result.to_dict()})
+            if json_path is None or str(json_path) != "-":
+                click.echo(f"{path}: no face ({describe_failure(result)})")
+            continue
         coefficients = list(result.shape_coefficients)[:k]
         match = identify_coefficients(clf, [coefficients], limit)[0]
-        out.append({"scan": path, "person": match.person, "score": match.score,
+        out.append({"scan": path, "person": match.person, "status": result.status, "score": match.score,
                     "best_match": match.best, "runner_up": match.runner_up,
                     "runner_up_score": match.runner_up_score, "threshold": limit,
                     "classifier": name, "fit": result.to_dict()})

@@ -1,4 +1,4 @@
-"""Depth maps: loading every input format, checks, the depth band, the face region and ROI crops.
+"""Depth maps: loading every input format, checks, the depth band and ROI crops.
 
 Depth is kept in millimetres as float64 with 0 meaning "no data" (the Kinect's own convention).
 """
@@ -16,11 +16,6 @@ MIN_VALID_PIXELS = 100
 # Float depth whose valid values all lie below this is taken to be in metres (a face at 20 mm is
 # not a Kinect scan; a face at 20 m is not either).
 METRES_IF_BELOW = 20.0
-FACE_RADIUS_MM = 90.0   # ter Haar and Veltkamp used 100 mm; a little less keeps it inside the model crop
-NOSE_CONTEXT_MM = 20.0  # Gaussian sigma of the surroundings the nose tip must stand out from
-NOSE_NEARNESS = 0.5     # prominence traded per mm behind the nearest point (tuned on synthetic
-                        # scans with hair, pitch +-12 deg, yaw +-20 deg: 0 of 120 misses > 10 px)
-FACE_DEPTH_MM = 60.0    # and no further behind the nose tip than the model crop (100 mm, 70 mm) reaches
 
 
 @dataclass(frozen=True)
@@ -163,15 +158,8 @@ def depth_band(depth: DepthMap, near_mm: float, far_mm: float) -> DepthMap:
         valid = d[d > 0]
         raise InputError(f"{depth.source}: nothing inside the depth band {near_mm:g}-{far_mm:g} mm "
                          f"(the scan spans {valid.min():.0f}-{valid.max():.0f} mm; "
-                         "set --near/--far or --band auto)")
+                         "change --near/--far or leave them out)")
     return depth.with_depth(kept)
-
-
-def auto_band(depth: DepthMap, thickness_mm: float = 170.0) -> tuple[float, float]:
-    """A band starting just in front of the nearest sizeable surface (robust to flying pixels)."""
-    valid = depth.depth_mm[depth.valid]
-    nearest = float(np.percentile(valid, 0.5))
-    return nearest - 20.0, nearest - 20.0 + thickness_mm
 
 
 def median_filtered(depth: DepthMap, size: int = 3) -> DepthMap:
@@ -197,96 +185,38 @@ def crop_roi(depth: DepthMap, roi: tuple[int, int, int, int]) -> DepthMap:
     return out
 
 
-def nose_tip_pixel(depth: DepthMap) -> tuple[int, int]:
-    """(u, v) of the nose tip on the largest connected blob (the head).
-
-    Not simply the nearest point: hair over a forehead tilted toward the camera, or a chin when
-    the head is bowed, can be nearer than the nose. The nose is the point that stands out most
-    from its surroundings (the mean depth within ~NOSE_CONTEXT_MM, holes and background ignored),
-    with a mild preference for near points (NOSE_NEARNESS mm of prominence per mm of depth).
-    """
-    from scipy.ndimage import gaussian_filter, label, median_filter
-
-    labels, n = label(depth.valid)
-    if n == 0:
-        raise InputError(f"{depth.source}: no depth left to find a face in")
-    sizes = np.bincount(labels.ravel())
-    sizes[0] = 0
-    blob = labels == int(np.argmax(sizes))
-    # A median filter keeps single flying pixels from being taken for the nose.
-    smooth = median_filter(np.where(blob, depth.depth_mm, 0.0), size=5)
-    ok = blob & (smooth > 0)
-    if not ok.any():
-        ok, smooth = blob, np.where(blob, depth.depth_mm, 0.0)
-    nearest = smooth[ok].min()
-    sigma_px = NOSE_CONTEXT_MM * depth.intrinsics.fx / nearest
-    # Normalised convolution: the surroundings' mean over valid pixels only.
-    support = gaussian_filter(ok.astype(float), sigma_px)
-    surroundings = gaussian_filter(np.where(ok, smooth, 0.0), sigma_px) / np.maximum(support, 1e-9)
-    score = surroundings - smooth - NOSE_NEARNESS * (smooth - nearest)
-    # Points with most of their surroundings missing lie on the blob's rim, never the nose.
-    score[~ok | (support < 0.5)] = -np.inf
-    if not np.isfinite(score).any():
-        score = np.where(ok, -smooth, -np.inf)
-    v, u = np.unravel_index(int(np.argmax(score)), score.shape)
-    return int(u), int(v)
-
-
-def face_region(depth: DepthMap, radius_mm: float = FACE_RADIUS_MM, margin_px: int = 4,
-                depth_mm: float = FACE_DEPTH_MM) -> DepthMap:
-    """The pixels within radius_mm of the nose tip and at most depth_mm behind it, cropped to
-    their bounding box (the same rule as the model's crop, so that both cover the same face)."""
-    u0, v0 = nose_tip_pixel(depth)
-    k = depth.intrinsics
-    tip = backproject(k, np.array([u0]), np.array([v0]), np.array([depth.depth_mm[v0, u0]]))[0]
-    vv, uu = np.nonzero(depth.valid)
-    pts = backproject(k, uu, vv, depth.depth_mm[vv, uu])
-    inside = (np.linalg.norm(pts - tip, axis=1) <= radius_mm) & (pts[:, 2] - tip[2] <= depth_mm)
-    if inside.sum() < MIN_VALID_PIXELS:
-        raise InputError(f"{depth.source}: too few pixels around the nose tip for a face")
-    mask = np.zeros(depth.shape, bool)
-    mask[vv[inside], uu[inside]] = True
-    rows, cols = np.nonzero(mask)
-    h, w = depth.shape
-    x0, x1 = max(cols.min() - margin_px, 0), min(cols.max() + margin_px + 1, w)
-    y0, y1 = max(rows.min() - margin_px, 0), min(rows.max() + margin_px + 1, h)
-    masked = depth.with_depth(np.where(mask, depth.depth_mm, 0.0))
-    return masked.crop(x0, y0, x1 - x0, y1 - y0)
-
-
 @dataclass(frozen=True)
 class Preprocessing:
-    """How a scan is prepared: the depth band (None = automatic), an ROI or the automatic face
-    region, and an optional median filter (size in pixels, 0 = off)."""
+    """How a frame is prepared before the face is looked for (localise.py): an optional fixed
+    depth band (the thesis kept 700-800 mm; None = none, the localiser finds the head at any
+    range), an optional ROI, and an optional median filter (size in pixels, 0 = off)."""
 
-    near_mm: float | None = 700.0
-    far_mm: float | None = 800.0
+    near_mm: float | None = None
+    far_mm: float | None = None
     roi: tuple[int, int, int, int] | None = None
-    face_radius_mm: float = FACE_RADIUS_MM
     median_px: int = 0
 
 
+THESIS_BAND_MM = (700.0, 800.0)
+
+
 def preprocess(depth: DepthMap, options: Preprocessing = Preprocessing()) -> DepthMap:
-    """Band crop, then ROI (as given) or the automatic face region, then the optional filter."""
-    if options.near_mm is None or options.far_mm is None:
-        near, far = auto_band(depth)
-        near = options.near_mm if options.near_mm is not None else near
-        far = options.far_mm if options.far_mm is not None else far
-    else:
-        near, far = options.near_mm, options.far_mm
-    out = depth_band(depth, near, far)
+    """Band crop (when near or far is set; the other end open), then the ROI, then the filter."""
+    out = depth
+    if options.near_mm is not None or options.far_mm is not None:
+        near = 0.0 if options.near_mm is None else options.near_mm
+        far = np.inf if options.far_mm is None else options.far_mm
+        out = depth_band(out, near, far)
     if options.roi is not None:
         out = crop_roi(out, options.roi)
-    else:
-        out = face_region(out, options.face_radius_mm)
     if options.median_px and options.median_px > 1:
         out = median_filtered(out, options.median_px)
     return out
 
 
-def band_range_mm(options: Preprocessing, depth: DepthMap) -> float:
-    """The depth range used to normalise the relative error (thesis eq. 5.1 used 255 grey levels)."""
+def band_range_mm(options: Preprocessing) -> float | None:
+    """The depth range that normalises the relative error (thesis eq. 5.1 used 255 grey levels):
+    a fixed band's far - near, else None (the fit uses its face region's depth span)."""
     if options.near_mm is not None and options.far_mm is not None:
         return float(options.far_mm - options.near_mm)
-    valid = depth.depth_mm[depth.valid]
-    return float(max(valid.max() - valid.min(), 1.0))
+    return None

@@ -14,7 +14,16 @@ class ModelError(PointfaceError):
 
 
 class FitError(PointfaceError):
-    """A fit could not be carried out on otherwise valid input (e.g. no face found)."""
+    """A fit could not be carried out on otherwise valid input."""
+
+
+class FitFailed(FitError):
+    """The scan was read, but no face was found or no plausible fit: not bad input, so the CLI
+    exits with EXIT_FIT_FAILED (3), not 2. `FitResult.raise_for_status()` raises it."""
+
+
+EXIT_BAD_INPUT = 2
+EXIT_FIT_FAILED = 3
 
 
 class GalleryError(PointfaceError):

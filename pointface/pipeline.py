@@ -9,7 +9,7 @@ from pathlib import Path
 from .camera import Intrinsics
 from .depth import DepthMap, Preprocessing, band_range_mm, load_depth, preprocess
 from .errors import InputError
-from .fitting import FitOptions, FitResult, fit
+from .fitting import FitOptions, FitResult, fit_scan
 from .models import MorphableModel
 
 
@@ -34,24 +34,29 @@ def load_landmarks(path) -> dict:
 
 def fit_file(path, model: MorphableModel, options: FitOptions = FitOptions(), *,
              intrinsics: Intrinsics, preprocessing: Preprocessing = Preprocessing(),
-             progress=None) -> tuple[FitResult, DepthMap]:
-    """Load a depth file, crop it as `preprocessing` says and fit `model` to it.
+             intrinsics_source: str = "", progress=None) -> tuple[FitResult, DepthMap | None]:
+    """Load a depth file, prepare it as `preprocessing` says, find the face and fit `model`.
 
-    Returns the FitResult (timings: fit_s the fit alone, total_s with loading and cropping) and
-    the pre-processed depth map it was fitted to.
+    Returns the FitResult (check `.ok`; timings: fit_s the localisation and fit, total_s with
+    loading) and the face region it was fitted to (None when no face was found).
     """
     start = time.perf_counter()
     depth = load_depth(path, intrinsics)
-    face = preprocess(depth, preprocessing)
-    result = fit(face, model, options, range_mm=band_range_mm(preprocessing, face), progress=progress)
+    frame = preprocess(depth, preprocessing)
+    result, face = fit_scan(frame, model, options, range_mm=band_range_mm(preprocessing),
+                            progress=progress)
     timings = {**result.timings, "total_s": time.perf_counter() - start}
-    return replace(result, timings=timings, scan=str(path)), face
+    camera = {**result.camera, "source": intrinsics_source} if intrinsics_source else result.camera
+    band = [preprocessing.near_mm, preprocessing.far_mm]
+    return replace(result, timings=timings, scan=str(path), camera=camera,
+                   localisation={**result.localisation, "band_mm": band}), face
 
 
 def fit_many(paths, model_path, options: FitOptions, *, intrinsics_spec, preprocessing,
              workers: int = 1, on_done=None):
     """Fit several scan files, in `workers` processes when > 1. Returns a list of
-    (path, FitResult or None, error message or None) in the order of `paths`."""
+    (path, FitResult or None, error message or None) in the order of `paths`; a FitResult may
+    still say that no face was found (`result.ok`)."""
     jobs = [(str(p), model_path, options, intrinsics_spec, preprocessing) for p in paths]
     results = [None] * len(jobs)
     if workers > 1 and len(jobs) > 1:
@@ -79,7 +84,8 @@ def _fit_job(job):
     path, model_path, options, intrinsics_spec, preprocessing = job
     try:
         model = _cached_model(model_path)
-        result, _ = fit_file(path, model, options, intrinsics=resolve_intrinsics(intrinsics_spec, Path(path)),
+        intrinsics, source = resolve_intrinsics(intrinsics_spec, Path(path))
+        result, _ = fit_file(path, model, options, intrinsics=intrinsics, intrinsics_source=source,
                              preprocessing=preprocessing)
         return path, result, None
     except PointfaceError as exc:

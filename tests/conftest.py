@@ -18,10 +18,10 @@ def _cache(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def default_model(_cache):
+def procedural_model(_cache):
     from pointface.models import load_model
 
-    return load_model("default")
+    return load_model("procedural")
 
 
 @pytest.fixture(scope="session")
@@ -34,11 +34,11 @@ def ict_model():
 
 
 @pytest.fixture(scope="session")
-def synthetic_scan(default_model):
+def synthetic_scan(procedural_model):
     """(uint16 depth, truth) of a random default-model face."""
     from pointface.synth import synthesize
 
-    return synthesize(default_model, rng=np.random.default_rng(11))
+    return synthesize(procedural_model, rng=np.random.default_rng(11))
 
 
 def write_png(path, array):

@@ -31,8 +31,9 @@ def test_parse_intrinsics_forms(tmp_path):
 def test_sidecar_is_used_automatically(tmp_path):
     scan = tmp_path / "scan.png"
     sidecar_path(scan).write_text(json.dumps({"fx": 400, "fy": 400, "cx": 10, "cy": 20}))
-    assert resolve_intrinsics(None, scan).fx == 400
-    assert resolve_intrinsics(None, tmp_path / "other.png") == KINECT_V1
+    k, source = resolve_intrinsics(None, scan)
+    assert k.fx == 400 and source.startswith("sidecar")
+    assert resolve_intrinsics(None, tmp_path / "other.png")[0] == KINECT_V1
 
 
 @pytest.mark.parametrize("text", ["1,2,3", "a,b,c,d", "-1,1,1,1", "nope"])

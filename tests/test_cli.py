@@ -53,7 +53,6 @@ def test_fit_reports_hair_left_out(runner, tmp_path):
 @pytest.mark.parametrize("make, message", [
     (lambda p: None, "file not found"),
     (lambda p: write_png(p, np.zeros((480, 640), np.uint8)), "8-bit"),
-    (lambda p: write_png(p, np.full((480, 640), 1500, np.uint16)), "nothing inside the depth band"),
     (lambda p: write_png(p, np.full((200, 100), 750, np.uint16)), "does not match"),
 ])
 def test_bad_scan_one_line_exit_2_no_outputs(runner, tmp_path, make, message):
@@ -65,6 +64,27 @@ def test_bad_scan_one_line_exit_2_no_outputs(runner, tmp_path, make, message):
     assert message in out.output and "Traceback" not in out.output
     assert len(out.output.strip().splitlines()) == 1 and "scan.png" in out.output
     assert not (tmp_path / "fit.json").exists() and not (tmp_path / "fit.png").exists()
+
+
+def test_fixed_band_with_nothing_inside_is_bad_input(runner, tmp_path):
+    scan = write_png(tmp_path / "scan.png", np.full((480, 640), 1500, np.uint16))
+    out = runner.invoke(cli, ["fit", str(scan), "--band", "fixed"])
+    assert out.exit_code == 2 and "nothing inside the depth band 700-800 mm" in out.output
+
+
+@pytest.mark.parametrize("kind", ["wall", "ball"])
+def test_a_scan_without_a_face_is_refused_with_exit_3(runner, tmp_path, kind):
+    """A flat wall once "fitted" with exit 0 and wrote a JSON of NaN; a head-sized ball too."""
+    from pointface.synth import synthesize_non_face
+
+    scan = write_png(tmp_path / "scan.png", synthesize_non_face(kind, rng=np.random.default_rng(2)))
+    out = runner.invoke(cli, ["fit", str(scan), "--json", str(tmp_path / "fit.json")])
+    assert out.exit_code == 3, out.output
+    assert "no face found" in out.output or "no plausible fit" in out.output
+    assert "Traceback" not in out.output and not (tmp_path / "fit.json").exists()
+    kept = runner.invoke(cli, ["fit", str(scan), "--json", str(tmp_path / "fit.json"), "--keep-failed"])
+    assert kept.exit_code == 3
+    assert json.loads((tmp_path / "fit.json").read_text())["status"] in ("no-face", "implausible")
 
 
 def test_roi_outside_and_bad_model(runner, tmp_path):

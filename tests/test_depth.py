@@ -92,31 +92,3 @@ def test_roi_crop_shifts_principal_point(synthetic_scan):
     np.testing.assert_allclose(p_full, p_crop)
     with pytest.raises(InputError, match="outside the 640x480 image"):
         crop_roi(d, (600, 100, 100, 100))
-
-
-def test_face_region_finds_the_nose(synthetic_scan):
-    scan, truth = synthetic_scan
-    face = preprocess(DepthMap(check_depth_map(scan), KINECT_V1), Preprocessing())
-    u, v = truth["landmarks_px"]["nose_tip"]
-    ox, oy = face.offset
-    assert 0 <= u - ox < face.shape[1] and 0 <= v - oy < face.shape[0]
-    assert 3000 < face.valid.sum() < 30000  # a face at 0.75 m is ~115 x 155 px
-
-
-def test_nose_tip_is_found_when_hair_is_nearer_than_the_nose(default_model):
-    """A head tilted back under 15 mm of hair: the hair on the forehead is the nearest point of
-    the scan, yet the nose tip is what stands out from its surroundings."""
-    from pointface.depth import depth_band, nose_tip_pixel
-    from pointface.pose import Pose
-    from pointface.synth import random_pose, synthesize
-
-    coefficients = np.zeros(default_model.n_components)
-    base = random_pose(default_model, default_model.instance(coefficients), KINECT_V1,
-                       np.random.default_rng(0))
-    scan, truth = synthesize(default_model, rng=np.random.default_rng(5), coefficients=coefficients,
-                             pose=Pose((15.0, 0.0, 0.0), base.translation_mm, 1.0), hair_mm=15.0)
-    depth = depth_band(DepthMap(check_depth_map(scan), KINECT_V1), 700, 800)
-    tip = np.array(truth["landmarks_px"]["nose_tip"])
-    nearest = np.unravel_index(np.argmin(np.where(depth.valid, depth.depth_mm, np.inf)), depth.shape)
-    assert np.hypot(*(np.array(nearest[::-1]) - tip)) > 30  # the trap is real
-    assert np.hypot(*(np.array(nose_tip_pixel(depth)) - tip)) < 6

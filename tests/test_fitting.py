@@ -14,14 +14,24 @@ def _scan(model, seed, **kwargs):
     return preprocess(DepthMap(check_depth_map(scan), KINECT_V1)), truth
 
 
+def _located(model, seed, **kwargs):
+    """The face region the localiser finds and its start pose, for tests of the later stages."""
+    from pointface.localise import localise
+
+    frame, truth = _scan(model, seed, **kwargs)
+    found = localise(frame, model)
+    assert found.found, found.reasons
+    return found.face, found.best.pose, truth
+
+
 def _pose_error(result, truth):
     rot = np.abs(np.subtract(result.pose.rotation_deg, truth["pose"]["rotation_deg"])).max()
     return rot
 
 
-def test_gauss_newton_recovers_pose_and_lowers_error(default_model):
-    face, truth = _scan(default_model, 21)
-    result = fit(face, default_model, FitOptions(method="gauss-newton", components=20))
+def test_gauss_newton_recovers_pose_and_lowers_error(procedural_model):
+    face, truth = _scan(procedural_model, 21)
+    result = fit(face, procedural_model, FitOptions(method="gauss-newton", components=20))
     assert _pose_error(result, truth) < 2.0
     assert result.metrics["relative_error_percent"] < 0.85 * result.initial_metrics["relative_error_percent"]
     assert result.metrics["rmse_mm"] < 2.5
@@ -39,20 +49,20 @@ def test_gauss_newton_recovers_ict_shape(ict_model):
     assert _pose_error(result, truth) < 2.0
 
 
-def test_hair_pulls_nothing_out_of_shape(default_model):
+def test_hair_pulls_nothing_out_of_shape(procedural_model):
     """The same face and noise with and without 10 mm of hair over the forehead: the hair is
     found as an occluder and the shape comes out nearly as well (before: 2.6 mm against 0.6)."""
     rmse, occluded = [], []
     for hair_mm in (0.0, 10.0):
-        face, truth = _scan(default_model, 31, hair_mm=hair_mm)
-        result = fit(face, default_model, FitOptions(components=20))
-        rmse.append(shape_rmse(default_model, result.shape_coefficients, truth["shape_coefficients"]))
+        face, truth = _scan(procedural_model, 31, hair_mm=hair_mm)
+        result = fit(face, procedural_model, FitOptions(components=20))
+        rmse.append(shape_rmse(procedural_model, result.shape_coefficients, truth["shape_coefficients"]))
         occluded.append(result.convergence["occluded_pixels"])
     assert rmse[1] <= 1.3 * rmse[0] + 0.1
     assert occluded[0] < 100 < 1000 < occluded[1]
 
 
-def test_gauss_newton_gradient_matches_finite_differences(default_model):
+def test_gauss_newton_gradient_matches_finite_differences(procedural_model):
     """The analytic Jacobians (rotation on SO(3), translation, scale, shape basis) against central
     differences of the robust cost on fixed correspondences, one-sided Tukey loss included."""
     from pointface.fitting import gauss_newton as gn
@@ -60,9 +70,9 @@ def test_gauss_newton_gradient_matches_finite_differences(default_model):
     from pointface.fitting.problem import FitProblem
     from pointface.render import mesh_scene
 
-    face, _ = _scan(default_model, 21, hair_mm=10.0)
-    problem = FitProblem(face, default_model, FitOptions(components=5), 100.0)
-    pose, _ = coarse_align(problem)
+    face, start, _ = _located(procedural_model, 21, hair_mm=10.0)
+    problem = FitProblem(face, procedural_model, FitOptions(components=5), 100.0)
+    pose, _ = coarse_align(problem, start)
     alpha = np.random.default_rng(0).normal(0.0, 0.5, 5)
     state = gn._State(pose.rotation, np.asarray(pose.translation_mm), 1.02, alpha, np.zeros(0))
     x_all = gn._posed(problem, state, problem.shape_block)
@@ -92,8 +102,8 @@ def test_coarse_alignment_holds_a_turned_face_under_hair(ict_model):
     from pointface.fitting.problem import FitProblem
     from pointface.pose import Pose
 
-    face, truth = _scan(ict_model, 1005, hair_mm=10.0)
-    pose, info = coarse_align(FitProblem(face, ict_model, FitOptions(), 100.0))
+    face, start, truth = _located(ict_model, 1005, hair_mm=10.0)
+    pose, info = coarse_align(FitProblem(face, ict_model, FitOptions(), 100.0), start)
     true_rotation = Pose.from_dict(truth["pose"]).rotation
     angle = np.degrees(np.arccos(np.clip((np.trace(pose.rotation.T @ true_rotation) - 1) / 2, -1, 1)))
     assert angle < 6.0 and info["icp_fitness"] > 0.5
@@ -108,26 +118,26 @@ def test_expression_kept_out_of_identity(ict_model):
 
 
 @pytest.mark.parametrize("method", ["crs2", "anneal"])
-def test_search_methods_improve_on_the_mean_face(default_model, method):
-    face, truth = _scan(default_model, 2)
+def test_search_methods_improve_on_the_mean_face(procedural_model, method):
+    face, truth = _scan(procedural_model, 2)
     options = FitOptions(method=method, components=4, evaluations_per_phase=40, seed=1)
-    result = fit(face, default_model, options)
+    result = fit(face, procedural_model, options)
     assert result.metrics["abs_error"] <= result.initial_metrics["abs_error"]
     assert result.convergence["evaluations"] <= 4 * 40 + 4
-    again = fit(face, default_model, options)
+    again = fit(face, procedural_model, options)
     assert again.shape_coefficients == result.shape_coefficients  # the seed makes it repeatable
 
 
-def test_reference_points_enter_the_error(default_model):
-    face, truth = _scan(default_model, 5)
+def test_reference_points_enter_the_error(procedural_model):
+    face, truth = _scan(procedural_model, 5)
     points = {k: truth["landmarks_px"][k] for k in ("nose_tip", "eye_inner_left", "eye_inner_right")}
-    result = fit(face, default_model, FitOptions(components=10, landmarks_px=points))
+    result = fit(face, procedural_model, FitOptions(components=10, landmarks_px=points))
     assert result.metrics["landmark_error_mm"] < 6.0
 
 
-def test_unknown_method_and_landmark_refused(default_model):
-    face, _ = _scan(default_model, 5)
+def test_unknown_method_and_landmark_refused(procedural_model):
+    face, _ = _scan(procedural_model, 5)
     with pytest.raises(InputError, match="method 'simplex'"):
-        fit(face, default_model, FitOptions(method="simplex"))
+        fit(face, procedural_model, FitOptions(method="simplex"))
     with pytest.raises(InputError, match="no such landmark"):
-        fit(face, default_model, FitOptions(landmarks_px={"chin_dimple": (300, 200)}))
+        fit(face, procedural_model, FitOptions(landmarks_px={"chin_dimple": (300, 200)}))

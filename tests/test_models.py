@@ -98,17 +98,17 @@ def test_ict_subset(ict_model):
     assert m.regions["crop"][m.nose_tip] and m.regions["crop"].sum() < 9409
 
 
-def test_default_model_is_deterministic_and_cached(default_model):
+def test_procedural_model_is_deterministic_and_cached(procedural_model):
     from pointface.models import procedural
 
-    again = load_model("default")
-    assert again.fingerprint == default_model.fingerprint
+    again = load_model("procedural")
+    assert again.fingerprint == procedural_model.fingerprint
     start = time.perf_counter()
-    load_model("default")
+    load_model("procedural")
     assert time.perf_counter() - start < 1.5  # loose: read from the cache, not rebuilt
     fresh = procedural.build()
-    np.testing.assert_allclose(fresh.sigma, default_model.sigma)
-    assert _orthonormal(default_model)
+    np.testing.assert_allclose(fresh.sigma, procedural_model.sigma)
+    assert _orthonormal(procedural_model)
     # ears and neck exist, so the crop matters
-    assert default_model.regions["ears"].any() and not (default_model.regions["crop"]
-                                                          & default_model.regions["ears"]).any()
+    assert procedural_model.regions["ears"].any() and not (procedural_model.regions["crop"]
+                                                          & procedural_model.regions["ears"]).any()

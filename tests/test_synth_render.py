@@ -20,11 +20,11 @@ def test_noise_model_matches_literature():
     assert abs(step[0]) < 2.5
 
 
-def test_synth_truth_and_sensor(default_model):
-    scan, truth = synthesize(default_model, rng=np.random.default_rng(3))
+def test_synth_truth_and_sensor(procedural_model):
+    scan, truth = synthesize(procedural_model, rng=np.random.default_rng(3))
     assert scan.dtype == np.uint16 and scan.shape == (480, 640)
     assert {"shape_coefficients", "pose", "landmarks_px", "model"} <= set(truth)
-    clean, _ = synthesize(default_model, rng=np.random.default_rng(3),
+    clean, _ = synthesize(procedural_model, rng=np.random.default_rng(3),
                           sensor=SensorModel(False, False, False, True))
     both = (scan > 0) & (clean > 0) & (clean < 1000)
     diff = scan[both].astype(float) - clean[both]
@@ -32,7 +32,7 @@ def test_synth_truth_and_sensor(default_model):
     assert (clean[(clean > 0) & (clean < 1000)] > 0).sum() > (scan[(scan > 0) & (scan < 1000)] > 0).sum()  # holes
 
 
-def test_same_seed_same_scan(default_model):
-    a, _ = synthesize(default_model, rng=np.random.default_rng(5))
-    b, _ = synthesize(default_model, rng=np.random.default_rng(5))
+def test_same_seed_same_scan(procedural_model):
+    a, _ = synthesize(procedural_model, rng=np.random.default_rng(5))
+    b, _ = synthesize(procedural_model, rng=np.random.default_rng(5))
     np.testing.assert_array_equal(a, b)

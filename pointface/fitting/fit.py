@@ -7,20 +7,37 @@ import numpy as np
 
 from ..depth import DepthMap
 from ..errors import InputError
+from ..localise import LocaliseOptions, localise
 from ..models import MorphableModel
+from ..pose import Pose
 from .icp import coarse_align
 from .problem import FitProblem
+from .quality import STATUS_NO_FACE, assess
 from .result import METHODS, FitOptions, FitResult
 
 
-def fit(scan: DepthMap, model: MorphableModel, options: FitOptions = FitOptions(), *,
-        range_mm: float = 100.0, progress=None) -> FitResult:
-    """Fit `model` to a pre-processed scan (see `depth.preprocess`).
+def fit(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOptions(), *,
+        range_mm: float | None = None, localise_options: LocaliseOptions = LocaliseOptions(),
+        progress=None) -> FitResult:
+    """Find the face on `depth` (a whole frame, a crop or a band; see `depth.preprocess`) and fit
+    `model` to it.
 
-    range_mm : depth range for the relative error delta_r (the band's far - near)
+    range_mm : depth range for the relative error delta_r (a fixed band's far - near); None:
+        the face region's own depth span
     progress : optional callable(stage: str, steps_done: int, stage_total: int)
-    Returns a FitResult; `timings["fit_s"]` is the fit alone (no loading, no output).
+    Returns a FitResult whatever happened: check `result.ok` (or call `raise_for_status()`);
+    `status` is "ok", "no-face" (nothing verified as a face: no pose, no coefficients) or
+    "implausible" (fitted, but failing a check in `quality.py`), with `reasons`.
+    `timings["fit_s"]` is localisation and fit, without loading or output.
     """
+    return fit_scan(depth, model, options, range_mm=range_mm, localise_options=localise_options,
+                    progress=progress)[0]
+
+
+def fit_scan(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOptions(), *,
+             range_mm: float | None = None, localise_options: LocaliseOptions = LocaliseOptions(),
+             progress=None) -> tuple[FitResult, DepthMap | None]:
+    """`fit`, also returning the face region it fitted (None when no face was found)."""
     if options.method not in METHODS:
         raise InputError(f"method {options.method!r}: choose one of {', '.join(METHODS)}")
     if options.components < 0:
@@ -32,8 +49,22 @@ def fit(scan: DepthMap, model: MorphableModel, options: FitOptions = FitOptions(
     import open3d  # noqa: F401  (imported before the clock starts: fit_s is the fit alone)
 
     start = time.perf_counter()
-    problem = FitProblem(scan, model, options, range_mm)
-    pose0, icp_info = coarse_align(problem)
+    found = localise(depth, model, localise_options)
+    located_s = time.perf_counter() - start
+    common = dict(method=options.method, model_name=model.name, model_path=model.source,
+                  model_fingerprint=model.fingerprint, scan=depth.source,
+                  camera=depth.intrinsics.to_dict(), localisation=found.to_dict())
+    if not found.found:
+        pose = found.best.pose if found.best else Pose()
+        return FitResult(shape_coefficients=(), expression_coefficients=(), pose=pose, metrics={},
+                         initial_metrics={}, timings={"fit_s": located_s, "localise_s": located_s},
+                         status=STATUS_NO_FACE, reasons=found.reasons, **common), None
+    face = found.face
+    if range_mm is None:
+        valid = face.depth_mm[face.valid]
+        range_mm = float(max(valid.max() - valid.min(), 1.0))
+    problem = FitProblem(face, model, options, range_mm)
+    pose0, icp_info = coarse_align(problem, found.best.pose)
     alpha0 = np.zeros(problem.components)
     initial = problem.metrics(pose0, alpha0)
     if options.method == "gauss-newton":
@@ -49,13 +80,15 @@ def fit(scan: DepthMap, model: MorphableModel, options: FitOptions = FitOptions(
         convergence = {**icp_info, "evaluations": int(sum(evaluations)),
                        "evaluations_per_phase": evaluations, "phases": list(options.phases)}
     metrics = problem.metrics(pose, alpha, beta)
+    status, reasons, checks = assess(problem, pose, alpha, beta, icp_info["icp_fitness"])
     fit_s = time.perf_counter() - start
-    return FitResult(
+    result = FitResult(
         shape_coefficients=tuple(float(a) for a in alpha),
         expression_coefficients=tuple(float(b) for b in beta),
-        pose=pose, metrics=metrics, initial_metrics=initial, method=options.method,
-        model_name=model.name, model_path=model.source, model_fingerprint=model.fingerprint,
-        timings={"fit_s": fit_s}, convergence=convergence, scan=scan.source)
+        pose=pose, metrics=metrics, initial_metrics=initial,
+        timings={"fit_s": fit_s, "localise_s": located_s}, convergence=convergence,
+        status=status, reasons=reasons, checks=checks, **common)
+    return result, face
 
 
 def fitted_mesh(result: FitResult, model: MorphableModel) -> tuple[np.ndarray, np.ndarray]:

@@ -1,10 +1,8 @@
-"""Coarse alignment of the cropped mean face to the scan: nose-tip guess, then Open3D ICP."""
+"""Coarse alignment of the cropped mean face to the face region: multi-scale Open3D ICP."""
 from __future__ import annotations
 
 import numpy as np
 
-from ..camera import backproject
-from ..depth import nose_tip_pixel
 from ..pose import MODEL_TO_CAMERA, Pose
 from .problem import FitProblem
 
@@ -18,20 +16,11 @@ ICP_RELATIVE_CHANGE = 1e-3
 ICP_VERTEX_STRIDE = 4
 
 
-def initial_guess(problem: FitProblem) -> Pose:
-    """Identity rotation (the face looking at the camera), the model's nose tip on the scan's."""
-    u, v = nose_tip_pixel(problem.scan)
-    tip = backproject(problem.scan.intrinsics, np.array([u]), np.array([v]),
-                      np.array([problem.scan.depth_mm[v, u]]))[0]
-    model_tip = MODEL_TO_CAMERA @ problem.model.mean[problem.model.nose_tip]
-    return Pose((0.0, 0.0, 0.0), tuple(tip - model_tip), 1.0)
-
-
-def coarse_align(problem: FitProblem, start: Pose | None = None) -> tuple[Pose, dict]:
-    """Rigid point-to-plane ICP of the mean face's crop onto the scan's point cloud."""
+def coarse_align(problem: FitProblem, start: Pose) -> tuple[Pose, dict]:
+    """Rigid point-to-plane ICP of the mean face's crop onto the scan's point cloud, from the
+    localiser's hypothesis `start` (see localise.py)."""
     import open3d as o3d
 
-    start = start or initial_guess(problem)
     # The scan's normals come from its pixel grid (no k-NN search), facing the camera already.
     points, normals = problem.surface.point_cloud()
     target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))

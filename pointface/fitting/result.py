@@ -59,10 +59,30 @@ class FitResult:
     timings: dict
     convergence: dict = field(default_factory=dict)
     scan: str = ""
+    status: str = "ok"
+    reasons: tuple = ()
+    checks: dict = field(default_factory=dict)
+    localisation: dict = field(default_factory=dict)
+    camera: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        """True when a face was found and the fit passed every plausibility check."""
+        return self.status == "ok"
+
+    def raise_for_status(self) -> "FitResult":
+        """Raise FitFailed (with the reasons) unless the fit is ok; returns self otherwise."""
+        if not self.ok:
+            from ..errors import FitFailed
+
+            raise FitFailed(f"{self.scan or 'scan'}: {describe_failure(self)}")
+        return self
 
     def to_dict(self) -> dict:
         return {
             "scan": self.scan,
+            "status": self.status,
+            "reasons": list(self.reasons),
             "shape_coefficients": list(self.shape_coefficients),
             "expression_coefficients": list(self.expression_coefficients),
             "pose": self.pose.to_dict(),
@@ -73,10 +93,15 @@ class FitResult:
                       "fingerprint": self.model_fingerprint},
             "timings": self.timings,
             "convergence": self.convergence,
+            "checks": self.checks,
+            "localisation": self.localisation,
+            "camera": self.camera,
         }
 
     def to_json(self, **kwargs) -> str:
-        return json.dumps(self.to_dict(), indent=kwargs.pop("indent", 2), **kwargs)
+        """Strict JSON (no NaN or infinity: a fit that made them is not ok, see quality.py)."""
+        return json.dumps(finite(self.to_dict()), indent=kwargs.pop("indent", 2), allow_nan=False,
+                          **kwargs)
 
     @classmethod
     def from_dict(cls, d: dict) -> "FitResult":
@@ -84,4 +109,26 @@ class FitResult:
                    Pose.from_dict(d["pose"]), d["metrics"], d.get("initial_metrics", {}),
                    d["method"], d["model"].get("name", ""), d["model"]["path"],
                    d["model"]["fingerprint"], d["timings"], d.get("convergence", {}),
-                   d.get("scan", ""))
+                   d.get("scan", ""), d.get("status", "ok"), tuple(d.get("reasons", ())),
+                   d.get("checks", {}), d.get("localisation", {}), d.get("camera", {}))
+
+
+def describe_failure(result: FitResult) -> str:
+    """One line: why a fit is not ok."""
+    what = "no face found" if result.status == "no-face" else "no plausible fit"
+    return f"{what}: {'; '.join(result.reasons) or result.status}"
+
+
+def finite(value):
+    """A copy of nested dicts/lists with NaN and infinities replaced by None (JSON null)."""
+    import math
+
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite(v) for v in value]
+    if hasattr(value, "item") and not isinstance(value, (str, bytes)):  # numpy scalars
+        return finite(value.item())
+    return value

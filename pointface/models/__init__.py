@@ -8,16 +8,24 @@ import numpy as np
 from ..errors import ModelError
 from .base import MorphableModel, with_default_regions
 
-__all__ = ["MorphableModel", "load_model", "default_model", "DEFAULT_MODEL"]
+__all__ = ["MorphableModel", "load_model", "procedural_model", "DEFAULT_MODEL", "PROCEDURAL_MODEL"]
 
+# "default": a real face model shipped with the package (the skin of ICT-FaceKit's neutral face
+# and 20 identity modes, MIT; scripts/make_ict_subset.py), so that a real frame fits out of the
+# box. "procedural": pointface's synthetic model, built on first use, for demos and tests.
 DEFAULT_MODEL = "default"
+PROCEDURAL_MODEL = "procedural"
+PACKAGED_DEFAULT = Path(__file__).resolve().parents[1] / "data" / "ict-face20.npz"
 
 
 def load_model(path=None) -> MorphableModel:
     """Load a model by path: a BFM 2009 `.mat`, a statismo `.h5` (BFM 2017/2019), an ICT-FaceKit
-    `FaceXModel/` folder, or None / "default" for the embedded procedural model."""
+    `FaceXModel/` folder, a pointface `.npz`, None / "default" for the packaged ICT-FaceKit subset,
+    or "procedural" for pointface's synthetic model."""
     if path is None or str(path) == DEFAULT_MODEL:
-        return default_model()
+        return with_default_regions(_from_npz(PACKAGED_DEFAULT, source=DEFAULT_MODEL))
+    if str(path) == PROCEDURAL_MODEL:
+        return procedural_model()
     path = Path(path)
     if not path.exists():
         raise ModelError(f"{path}: model file not found")
@@ -30,13 +38,18 @@ def load_model(path=None) -> MorphableModel:
     elif path.suffix.lower() in (".h5", ".hdf5"):
         from . import statismo
         model = statismo.load(path)
+    elif path.suffix.lower() == ".npz":
+        try:
+            model = _from_npz(path, source=str(path))
+        except (OSError, KeyError, ValueError) as exc:
+            raise ModelError(f"{path}: not a pointface .npz model ({exc.__class__.__name__}: {exc})") from None
     else:
-        raise ModelError(f"{path}: unknown model layout (expected .mat, .h5 or an ICT folder)")
+        raise ModelError(f"{path}: unknown model layout (expected .mat, .h5, .npz or an ICT folder)")
     return with_default_regions(model)
 
 
-def default_model() -> MorphableModel:
-    """The embedded procedural model, built once and cached in the user's cache directory."""
+def procedural_model() -> MorphableModel:
+    """The procedural (synthetic) model, built once and cached in the user's cache directory."""
     from . import procedural
 
     cache = _cache_dir() / f"default-model-v{procedural.GENERATOR_VERSION}.npz"
@@ -71,10 +84,15 @@ def _to_npz(model: MorphableModel, path: Path) -> None:
         pass  # no writable cache: the model is simply rebuilt next time
 
 
-def _from_npz(path: Path) -> MorphableModel:
-    with np.load(path) as z:
+def _from_npz(path: Path, source: str = "embedded") -> MorphableModel:
+    """A pointface .npz model (the packaged default, the procedural model's cache): plain
+    arrays, read without unpickling anything (allow_pickle=False)."""
+    with np.load(path, allow_pickle=False) as z:
         landmarks = dict(zip(z["landmark_names"].tolist(), z["landmark_index"].tolist()))
-        regions = dict(zip(z["region_names"].tolist(), z["regions"]))
-        return MorphableModel(name="pointface procedural default", mean=z["mean"],
-                              basis=z["basis"], sigma=z["sigma"], triangles=z["triangles"],
-                              landmarks=landmarks, regions=regions, source="embedded")
+        regions = (dict(zip(z["region_names"].tolist(), z["regions"])) if "regions" in z.files
+                   else {})
+        name = str(z["name"]) if "name" in z.files else "pointface procedural default"
+        return MorphableModel(name=name, mean=z["mean"].astype(np.float64),
+                              basis=z["basis"].astype(np.float64), sigma=z["sigma"].astype(np.float64),
+                              triangles=z["triangles"], landmarks=landmarks, regions=regions,
+                              source=source)

@@ -1,0 +1,185 @@
+"""Fit hard simulated frames (torso, walls, chairs, flying pixels, fringes, beards, glasses,
+hands; Kinect v1 and v2; 0.5-1.5 m; yaw to +-60 deg) and frames without a face; write the
+tables to BENCHMARKS.md.
+
+Usage: python benchmarks/hard_sim.py [--scans 100] [--quick]
+
+In-span: faces drawn from the fitted model itself (the best case), shape RMSE over the inner
+face after rigid alignment (evaluation.shape_rmse). Out of span: faces of the procedural default
+model fitted with ICT (and ICT faces fitted with the default model), both measured by surface
+distance: the RMS distance (mm) from the true inner face's vertices (camera frame) to the fitted
+mesh, the same measure for the in-span fits beside it. Non-faces: walls, balls, torsos without a
+head, empty rooms; every one must be refused.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import pandas as pd
+
+from common import ROOT, SHARED, machine, markdown_table, write_section
+
+from pointface.camera import KINECT_V1, KINECT_V2
+from pointface.depth import DepthMap, check_depth_map
+from pointface.evaluation import shape_rmse
+from pointface.fitting import FitOptions, fit
+from pointface.models import load_model
+from pointface.pose import Pose
+from pointface.synth import random_pose, random_scene, synthesize, synthesize_non_face
+
+ICT = SHARED / "models" / "ict-facekit" / "FaceXModel"
+CAMERAS = {"kinect-v1": KINECT_V1, "kinect-v2": KINECT_V2}
+
+
+def surface_rms(truth_model, truth, fitted_model, result) -> float:
+    """RMS distance (mm) from the true inner face (camera frame) to the fitted mesh."""
+    import open3d as o3d
+
+    idx = np.flatnonzero(truth_model.regions["inner_face"])
+    true_pts = Pose.from_dict(truth["pose"]).apply(
+        truth_model.instance(truth["shape_coefficients"], vertices=idx))
+    fitted = result.pose.apply(fitted_model.instance(result.shape_coefficients))
+    tri = fitted_model.triangles[np.isin(fitted_model.triangles,
+                                         np.flatnonzero(fitted_model.regions["crop"])).all(axis=1)]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(fitted.astype(np.float32)),
+                        o3d.core.Tensor(tri.astype(np.uint32)))
+    d = scene.compute_distance(o3d.core.Tensor(true_pts.astype(np.float32))).numpy()
+    return float(np.sqrt(np.mean(d ** 2)))
+
+
+def frame(truth_model, seed, yaw_limit=60.0):
+    rng = np.random.default_rng(seed)
+    camera = "kinect-v2" if seed % 2 else "kinect-v1"
+    k = CAMERAS[camera]
+    alpha = np.clip(rng.standard_normal(truth_model.n_components), -3, 3)
+    shape = truth_model.instance(alpha)
+    pose = random_pose(truth_model, shape, k, rng, nose_depth_mm=(500.0, 1500.0),
+                       yaw_deg=(-yaw_limit, yaw_limit), pitch_deg=(-20.0, 20.0), roll_deg=(-15.0, 15.0))
+    scene = random_scene(rng, camera)
+    scan, truth = synthesize(truth_model, rng=rng, coefficients=alpha, pose=pose, intrinsics=k,
+                             scene=scene)
+    return DepthMap(check_depth_map(scan), k, f"sim{seed}"), truth, camera, scene
+
+
+def run_faces(truth_name, truth_model, fit_name, fit_model, n, seed0):
+    rows = []
+    for i in range(n):
+        depth, truth, camera, scene = frame(truth_model, seed0 + i)
+        start = time.perf_counter()
+        result = fit(depth, fit_model, FitOptions(components=20))
+        seconds = time.perf_counter() - start
+        row = {"faces": truth_name, "fitted": fit_name, "scan": i, "camera": camera,
+               "yaw_abs_deg": abs(truth["pose"]["rotation_deg"][1]),
+               "nose_depth_mm": truth.get("nose_tip_mm", [0, 0, np.nan])[2],
+               "status": result.status, "fit_s": seconds,
+               "occluders": "+".join(n for n, on in (("fringe", scene.fringe_mm), ("beard", scene.beard_mm),
+                                                      ("glasses", scene.glasses), ("hand", scene.hand)) if on)}
+        if result.shape_coefficients:
+            if truth_model is fit_model:
+                row["shape_rmse_mm"] = shape_rmse(fit_model, result.shape_coefficients,
+                                                  truth["shape_coefficients"])
+            row["surface_rms_mm"] = surface_rms(truth_model, truth, fit_model, result)
+        rows.append(row)
+        print(f"{truth_name}->{fit_name} {i:3d} {camera} yaw {row['yaw_abs_deg']:4.0f} "
+              f"z {row['nose_depth_mm']:5.0f} {result.status:11s} rmse {row.get('shape_rmse_mm', np.nan):5.2f} "
+              f"surf {row.get('surface_rms_mm', np.nan):5.2f} {seconds:.2f} s {row['occluders']}", flush=True)
+    return pd.DataFrame(rows)
+
+
+def run_non_faces(model, n):
+    rows = []
+    for kind in ("wall", "ball", "torso", "room"):
+        for i in range(n):
+            camera = "kinect-v2" if i % 2 else "kinect-v1"
+            scan = synthesize_non_face(kind, rng=np.random.default_rng(700 + i),
+                                       intrinsics=CAMERAS[camera], camera=camera)
+            result = fit(DepthMap(check_depth_map(scan), CAMERAS[camera]), model, FitOptions(components=20))
+            rows.append({"kind": kind, "camera": camera, "status": result.status,
+                         "reason": result.reasons[0] if result.reasons else ""})
+    return pd.DataFrame(rows)
+
+
+def yaw_table(table):
+    ok = table[table.status == "ok"]
+    bins = pd.cut(table.yaw_abs_deg, [0, 15, 30, 45, 60], include_lowest=True)
+    okbins = pd.cut(ok.yaw_abs_deg, [0, 15, 30, 45, 60], include_lowest=True)
+    out = pd.DataFrame({"scans": table.groupby(bins, observed=False).size(),
+                        "refused": table[table.status != "ok"].groupby(bins[table.status != "ok"], observed=False).size(),
+                        "median shape RMSE mm (ok)": ok.groupby(okbins, observed=False).shape_rmse_mm.median().round(2),
+                        "ok with RMSE > 3 mm": ok[ok.shape_rmse_mm > 3].groupby(okbins[ok.shape_rmse_mm > 3], observed=False).size()})
+    out.index = [f"|yaw| {b}" for b in out.index.astype(str)]
+    return out.fillna(0).reset_index(names="yaw")
+
+
+def depth_table(table):
+    ok = table[table.status == "ok"]
+    bins = pd.cut(ok.nose_depth_mm, [400, 750, 1000, 1250, 1600])
+    allbins = pd.cut(table.nose_depth_mm, [400, 750, 1000, 1250, 1600])
+    out = pd.DataFrame({"scans": table.groupby(allbins, observed=False).size(),
+                        "ok": ok.groupby(bins, observed=False).size(),
+                        "median shape RMSE mm (ok)": ok.groupby(bins, observed=False).shape_rmse_mm.median().round(2)})
+    out.index = [f"nose at {b} mm" for b in out.index.astype(str)]
+    return out.fillna(0).reset_index(names="distance")
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scans", type=int, default=100)
+    parser.add_argument("--quick", action="store_true", help="10 scans, 2 non-faces per kind")
+    args = parser.parse_args()
+    n = 10 if args.quick else args.scans
+    out = ROOT / "benchmarks" / "out"
+    out.mkdir(exist_ok=True)
+    default, ict = load_model("procedural"), load_model(ICT)
+    sections = []
+    tables = {}
+    for name, model in (("ICT", ict), ("procedural", default)):
+        t = run_faces(name, model, name, model, n, 5000)
+        t.to_csv(out / f"hard_sim_{name}.csv", index=False)
+        tables[name] = t
+        sections.append(f"### {name} faces fitted with {name} (in span: the best case)\n\n"
+                        + markdown_table(yaw_table(t)) + "\n\n" + markdown_table(depth_table(t)))
+    span_rows = []
+    for truth_name, truth_model, fit_name, fit_model in (("procedural", default, "ICT", ict),
+                                                         ("ICT", ict, "procedural", default)):
+        t = run_faces(truth_name, truth_model, fit_name, fit_model, max(n // 2, 5), 8000)
+        t.to_csv(out / f"hard_sim_{truth_name}_by_{fit_name}.csv", index=False)
+        inspan = tables[fit_name]
+        ok, ok_in = t[t.status == "ok"], inspan[inspan.status == "ok"]
+        span_rows.append({"faces": truth_name, "fitted with": fit_name, "scans": len(t),
+                          "ok": len(ok), "median surface RMS mm": round(float(ok.surface_rms_mm.median()), 2),
+                          "in-span median surface RMS mm": round(float(ok_in.surface_rms_mm.median()), 2),
+                          "ratio": round(float(ok.surface_rms_mm.median() / ok_in.surface_rms_mm.median()), 2)})
+    nonface = run_non_faces(load_model("default"), 2 if args.quick else 10)
+    nonface.to_csv(out / "hard_sim_non_faces.csv", index=False)
+    nf = nonface.groupby("kind").agg(frames=("status", "size"),
+                                     refused=("status", lambda s: int((s != "ok").sum()))).reset_index()
+    ict_ok = tables["ICT"][tables["ICT"].status == "ok"]
+    summary = [
+        f"- ICT in span, |yaw| <= 45: {int(((ict_ok.yaw_abs_deg <= 45) & (ict_ok.shape_rmse_mm > 3)).sum())} "
+        f"successful fits with shape RMSE > 3 mm; median {ict_ok[ict_ok.yaw_abs_deg <= 45].shape_rmse_mm.median():.2f} mm "
+        f"(45-60 deg: {ict_ok[ict_ok.yaw_abs_deg > 45].shape_rmse_mm.median():.2f} mm); "
+        f"{int((tables['ICT'].status != 'ok').sum())} of {len(tables['ICT'])} refused",
+        f"- median fit_s (localisation and fit, 640x480 or 512x424 frames): ICT "
+        f"{tables["ICT"].fit_s.median():.2f} s, procedural {tables["procedural"].fit_s.median():.2f} s",
+    ]
+    text = (f"## Hard simulated frames\n\nMachine: {machine()}. Script: `benchmarks/hard_sim.py` "
+            f"({n} frames per model).\n\n"
+            "Frames from `synth.random_scene`: torso and neck, a wall or a chair and wall behind (or "
+            "nothing), 30-60 % flying pixels along depth edges, and each with probability 0.3 a hair "
+            "fringe to the brows, a beard, glasses, a hand over the face; Kinect v1 (640x480) and v2 "
+            "(512x424) alternately, the nose at 0.5-1.5 m, yaw +-60, pitch +-20, roll +-15 deg, "
+            "20 components, `pointface fit`'s defaults.\n\n" + "\n".join(summary) + "\n\n"
+            + "\n\n".join(sections)
+            + "\n\n### Faces outside the fitted model's span (surface distance)\n\n"
+            + markdown_table(pd.DataFrame(span_rows))
+            + "\n\n### Frames without a face (the packaged default model)\n\n" + markdown_table(nf) + "\n")
+    print(text)
+    write_section("hard-sim", text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,158 @@
+"""Fit the real Kinect v2 frames of ../shared/data/kinect2-faces and the PCL Kinect v1 frame;
+compare with the hand-labelled landmarks; write the tables to BENCHMARKS.md.
+
+Usage: python benchmarks/real_frames.py [--step 1] [--models ict,default]
+
+Per frame: `pointface fit`'s defaults (localisation on the whole crop, gauss-newton, 20
+components, the sidecar intrinsics). Landmark error: the fitted model's landmark vertex (camera
+frame) against the labelled pixel back-projected with the median depth of its 3x3 neighbourhood,
+in mm (3-D). Nose-tip detection error: the localiser's candidate pixel against the label, in px
+and in mm at the frame's depth. Consistency: distances between fitted coefficient vectors (shape
+only, first 10 components, in sigmas) of one person's frames against those between people.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+import pandas as pd
+
+from common import ROOT, SHARED, machine, markdown_table, write_section
+
+from pointface.camera import backproject, load_intrinsics_json
+from pointface.depth import load_depth
+from pointface.fitting import FitOptions, fit_scan
+from pointface.models import load_model
+
+FACES = SHARED / "data" / "kinect2-faces"
+PCL = SHARED / "data" / "pcl-person-kinect1" / "person_depth_mm.png"
+MODELS = {"ict": SHARED / "models" / "ict-facekit" / "FaceXModel", "default": "default",
+          "procedural": "procedural"}
+NAMES = ("nose_tip", "eye_outer_right", "eye_inner_right", "eye_inner_left", "eye_outer_left",
+         "mouth_right", "mouth_left")
+
+
+def labelled_point(depth, uv):
+    """The labelled pixel back-projected (camera frame, mm) with its neighbourhood's median depth."""
+    u, v = int(round(uv[0])), int(round(uv[1]))
+    window = depth.depth_mm[max(v - 1, 0):v + 2, max(u - 1, 0):u + 2]
+    window = window[window > 0]
+    if window.size == 0:
+        return None
+    return backproject(depth.intrinsics, np.array([uv[0]]), np.array([uv[1]]),
+                       np.array([np.median(window)]))[0]
+
+
+def fit_frames(model, frames):
+    rows = []
+    options = FitOptions(components=20)
+    for path in frames:
+        k = load_intrinsics_json(path.with_name(path.stem + ".intrinsics.json"))
+        depth = load_depth(path, k)
+        labels = json.loads(path.with_name(path.stem + ".landmarks.json").read_text())
+        start = time.perf_counter()
+        result, _ = fit_scan(depth, model, options)
+        seconds = time.perf_counter() - start
+        row = {"person": path.parent.name, "frame": path.stem, "status": result.status,
+               "fit_s": seconds, "reasons": "; ".join(result.reasons),
+               **{k: result.checks.get(k) for k in ("inlier_share", "robust_residual_mm",
+                                                     "face_to_smooth", "icp_fitness")}}
+        best = result.localisation.get("best")
+        if best:
+            cu, cv = best["nose_px"]
+            tu, tv = labels["nose_tip"]
+            z = depth.depth_mm[int(tv), int(tu)] or np.median(depth.depth_mm[depth.valid])
+            row["candidate_px"] = float(np.hypot(cu - tu, cv - tv))
+            row["candidate_mm"] = row["candidate_px"] * z / k.fx
+        if result.shape_coefficients:
+            vertices = result.pose.apply(model.instance(result.shape_coefficients))
+            for name in NAMES:
+                target = labelled_point(depth, labels[name])
+                if target is not None and name in model.landmarks:
+                    row[f"{name}_mm"] = float(np.linalg.norm(vertices[model.landmarks[name]] - target))
+            row["coefficients"] = list(result.shape_coefficients[:10])
+            row["yaw_deg"] = result.pose.rotation_deg[1]
+        rows.append(row)
+        print(f"{path.parent.name}/{path.name}: {result.status:11s} nose {row.get('nose_tip_mm', np.nan):6.1f} mm  "
+              f"{seconds:.2f} s  {row['reasons'][:80]}", flush=True)
+    return pd.DataFrame(rows)
+
+
+def consistency(table):
+    """Median distance (sigmas) between coefficient vectors of one person and of different people."""
+    ok = table[table.status == "ok"].dropna(subset=["coefficients"])
+    vectors = np.array(ok.coefficients.tolist())
+    people = ok.person.to_numpy()
+    d = np.linalg.norm(vectors[:, None] - vectors[None], axis=2)
+    same = people[:, None] == people[None]
+    upper = np.triu(np.ones_like(d, bool), 1)
+    return float(np.median(d[same & upper])), float(np.median(d[~same & upper]))
+
+
+def summary(name, table):
+    ok = table.status == "ok"
+    nose = table.nose_tip_mm
+    corners = table[[f"{n}_mm" for n in NAMES[1:]]].to_numpy().ravel()
+    corners = corners[np.isfinite(corners)]
+    within, between = consistency(table)
+    failed_far = int(((table.nose_tip_mm > 20) & ok).sum())
+    return {"model": name, "frames": len(table), "ok": int(ok.sum()),
+            "nose candidate median mm": round(float(table.candidate_mm.median()), 1),
+            "fitted nose median mm": round(float(nose.median()), 1),
+            "fitted nose within 10 mm": f"{100 * float((nose <= 10).mean()):.1f} %",
+            "ok fits > 20 mm off": failed_far,
+            "eye/mouth corners median mm": round(float(np.median(corners)), 1) if corners.size else None,
+            "same person / between people (sigma)": f"{within:.2f} / {between:.2f}",
+            "median fit s": round(float(table.fit_s.median()), 2)}
+
+
+def pcl_frame(model):
+    k = load_intrinsics_json(PCL.with_name(PCL.stem + ".intrinsics.json"))
+    result, _ = fit_scan(load_depth(PCL, k), model, FitOptions(components=20))
+    nose = None
+    if result.shape_coefficients:
+        from pointface.camera import project
+
+        nose = project(k, result.pose.apply(model.mean[[model.nose_tip]]))[0].round(0).tolist()
+    return result, nose
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--step", type=int, default=1, help="fit every STEP-th frame")
+    parser.add_argument("--models", default="default,ict,procedural")
+    args = parser.parse_args()
+    if not FACES.exists():
+        sys.exit(f"{FACES} is absent")
+    frames = sorted(FACES.glob("person*/*.png"))[::args.step]
+    out = ROOT / "benchmarks" / "out"
+    out.mkdir(exist_ok=True)
+    rows, pcl = [], []
+    for name in args.models.split(","):
+        model = load_model(MODELS[name])
+        table = fit_frames(model, frames)
+        table.to_csv(out / f"real_frames_{name}.csv", index=False)
+        rows.append(summary(name, table))
+        result, nose = pcl_frame(model)
+        pcl.append(f"- {name}: status **{result.status}**"
+                   + (f", fitted nose tip at pixel {nose}" if nose else "")
+                   + (f" ({'; '.join(result.reasons)})" if result.reasons else ""))
+    frame = pd.DataFrame(rows)
+    print(frame.to_string(index=False))
+    text = (f"## Real Kinect frames\n\nMachine: {machine()}. Script: `benchmarks/real_frames.py`"
+            f" (every {args.step}. frame).\n\n"
+            f"`../shared/data/kinect2-faces`: {len(frames)} real Kinect v2 face crops of 6 people "
+            "(0.7-1.0 m, expressions changing every frame, hand-labelled landmarks), fitted with "
+            "`pointface fit`'s defaults. Errors are 3-D distances between the fitted model's "
+            "landmark vertices and the labelled pixels back-projected.\n\n"
+            + markdown_table(frame)
+            + "\n\n`../shared/data/pcl-person-kinect1` (real Kinect v1 frame, person with torso, "
+              "head in profile, facing image-right):\n" + "\n".join(pcl) + "\n")
+    write_section("real-frames", text)
+
+
+if __name__ == "__main__":
+    main()

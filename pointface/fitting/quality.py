@@ -1,0 +1,134 @@
+"""Is a fit a fit? The checks behind FitResult.status, each a number and a limit.
+
+A fitter always returns its best numbers, whether it fitted a face, a wall or a shoulder. These
+checks decide what those numbers mean: the share of the face's visible vertices that found the
+scan, the robust residual there, whether the face explains the scan better than a smooth
+surface would (a wall or a ball is smooth; a face has a nose), coverage, and pose, scale and
+coefficients a person can have.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..pose import Pose
+
+STATUS_OK = "ok"
+STATUS_NO_FACE = "no-face"
+STATUS_IMPLAUSIBLE = "implausible"
+
+
+@dataclass(frozen=True)
+class QualityLimits:
+    """When a fit counts as a face. Set on real Kinect v2 frames (../shared/data/kinect2-faces)
+    and on our simulator's faces and non-faces (walls, balls, torsos, rooms); see BENCHMARKS.md.
+
+    inlier_mm : a visible inner-face vertex within this of the scan's surface is an inlier
+    min_inlier_share : of the visible inner-face vertices not hidden by an occluder
+    max_robust_residual_mm : 1.4826 x the median absolute point-to-plane residual of the inliers
+    max_face_to_smooth : the face's RMS residual over the smooth surface's (a quadric fitted to
+        the same scan points); a face explains its nose, a quadric does not
+    """
+
+    inlier_mm: float = 5.0
+    # On the 108 real frames of the benchmark (every 3rd), ICT: the 3 fits > 20 mm off had inlier
+    # shares 0.65-0.74, face/smooth 0.58-1.02, robust residuals 2.2-2.5 mm; the 104 others
+    # 0.53-0.99 (median 0.85), 0.22-0.72 (median 0.34), 1.1-2.6 mm (median 1.6). These limits
+    # pass every fit within 10 mm of the labelled nose and none beyond 20 mm (face/smooth alone
+    # rejects the three).
+    min_inlier_share: float = 0.6   # synthetic Kinect v1 scans with shadow holes: ~0.66
+    max_robust_residual_mm: float = 2.5
+    max_face_to_smooth: float = 0.55
+    min_icp_fitness: float = 0.4
+    min_coverage: float = 0.5
+    scale_range: tuple = (0.85, 1.15)
+    max_tilt_deg: float = 50.0      # pitch and roll
+    max_yaw_deg: float = 80.0
+    max_abs_coefficient: float = 10.0  # real faces beyond a 20-identity ICT subset reach 6-9 (kinect2-faces)
+
+
+def _inner_face_residuals(problem, pose: Pose, alpha, beta):
+    """Point-to-plane residuals (m,) of the visible, facing inner-face vertices that have a scan
+    partner, the partner points (m, 3), and the count of visible vertices."""
+    from ..render import depth_along_rays, mesh_scene
+
+    x = problem.posed(pose, alpha, beta if len(beta) else None)
+    normals = problem.vertex_normals(x)
+    inner = problem.model.regions["inner_face"][problem.crop]
+    facing = inner & (np.sum(normals * x, axis=1) < 0)
+    scene = mesh_scene(x, problem.triangles)
+    hit = depth_along_rays(scene, x / x[:, 2:3])
+    visible = facing & (hit >= x[:, 2] - 2.0)
+    ok, p, n = problem.surface.lookup(x[visible])
+    r = np.sum(n * (x[visible] - p), axis=1)
+    return r[ok], p[ok], int(visible.sum())
+
+
+def _smooth_surface_rms(points: np.ndarray) -> float:
+    """RMS distance (mm, along z) of points from the quadric z = f(x, y) fitted to them."""
+    x, y, z = points.T
+    x = x - x.mean()
+    y = y - y.mean()
+    a = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=1)
+    coef, *_ = np.linalg.lstsq(a, z, rcond=None)
+    return float(np.sqrt(np.mean((a @ coef - z) ** 2)))
+
+
+def assess(problem, pose: Pose, alpha, beta, icp_fitness: float,
+           limits: QualityLimits = QualityLimits()) -> tuple[str, tuple, dict]:
+    """(status, reasons, checks) of a fitted pose and shape on its problem's scan."""
+    r, points, n_visible = _inner_face_residuals(problem, pose, alpha, beta)
+    inliers = np.abs(r) <= limits.inlier_mm
+    # Scan points well in front of the face are occluders (hair, a hand, glasses): they neither
+    # confirm nor refute it. Vertices with no scan partner (holes) count against it.
+    occluded = r < -limits.inlier_mm
+    judged = max(n_visible - int(occluded.sum()), 1)
+    checks = {"icp_fitness": float(icp_fitness), "visible_vertices": n_visible,
+              "occluded_share": float(occluded.sum() / max(n_visible, 1)),
+              "inlier_share": float(inliers.sum() / judged)}
+    reasons = []
+    if inliers.sum() >= 20:
+        ri = r[inliers]
+        checks["robust_residual_mm"] = float(1.4826 * np.median(np.abs(ri)))
+        face_rms = float(np.sqrt(np.mean(ri ** 2)))
+        smooth_rms = _smooth_surface_rms(points[inliers])
+        checks["face_to_smooth"] = face_rms / max(smooth_rms, 1e-6)
+    else:
+        checks["robust_residual_mm"] = None
+        checks["face_to_smooth"] = None
+        reasons.append("fewer than 20 of the face's vertices found the scan")
+    metrics = problem.metrics(pose, alpha, beta if len(beta) else None)
+    checks["coverage"] = metrics["coverage"]
+    rx, ry, rz = pose.rotation_deg
+    checks["rotation_deg"] = [rx, ry, rz]
+    checks["scale"] = pose.scale
+    checks["max_abs_coefficient"] = float(np.max(np.abs(alpha))) if len(alpha) else 0.0
+
+    if checks["inlier_share"] < limits.min_inlier_share:
+        reasons.append(f"only {100 * checks['inlier_share']:.0f} % of the face's visible, unoccluded "
+                       f"vertices lie within {limits.inlier_mm:g} mm of the scan "
+                       f"(>= {100 * limits.min_inlier_share:.0f} % needed)")
+    if checks["robust_residual_mm"] is not None and checks["robust_residual_mm"] > limits.max_robust_residual_mm:
+        reasons.append(f"robust residual {checks['robust_residual_mm']:.1f} mm "
+                       f"(at most {limits.max_robust_residual_mm:g} mm)")
+    if checks["face_to_smooth"] is not None and checks["face_to_smooth"] > limits.max_face_to_smooth:
+        reasons.append(f"a smooth surface explains the scan about as well as the face "
+                       f"(residual ratio {checks['face_to_smooth']:.2f}, a face <= "
+                       f"{limits.max_face_to_smooth:g}): no nose, no eye sockets")
+    if icp_fitness < limits.min_icp_fitness:
+        reasons.append(f"ICP fitness {icp_fitness:.2f} (at least {limits.min_icp_fitness:g})")
+    if checks["coverage"] < limits.min_coverage:
+        reasons.append(f"the face covers {100 * checks['coverage']:.0f} % of the face region "
+                       f"(at least {100 * limits.min_coverage:.0f} %)")
+    if max(abs(rx), abs(rz)) > limits.max_tilt_deg or abs(ry) > limits.max_yaw_deg:
+        reasons.append(f"implausible head rotation ({rx:+.0f}, {ry:+.0f}, {rz:+.0f}) deg")
+    if not limits.scale_range[0] <= pose.scale <= limits.scale_range[1]:
+        reasons.append(f"implausible scale {pose.scale:.2f}")
+    if checks["max_abs_coefficient"] > limits.max_abs_coefficient:
+        reasons.append(f"a shape coefficient reached {checks['max_abs_coefficient']:.1f} sigma")
+    values = [pose.scale, *pose.translation_mm, *pose.rotation_deg, *alpha, *beta]
+    if not np.all(np.isfinite(values)):
+        reasons.append("the fit produced NaN or infinite values")
+    return (STATUS_OK if not reasons else STATUS_IMPLAUSIBLE), tuple(reasons), checks
+

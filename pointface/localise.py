@@ -1,0 +1,388 @@
+"""Finding the face on a real frame: clean, segment, nose-tip candidates, hypotheses verified by
+aligning the model's mean face.
+
+A real frame holds a head touching a torso, a chair or a wall, hair and clutter at its edges,
+flying pixels along depth edges and faces turned by up to 60 degrees. No single heuristic (the
+nearest point, the most prominent point) survives all of that, so:
+
+1. flying pixels (few neighbours at their depth) are dropped;
+2. the frame is cut into smooth segments at depth discontinuities; segments too small for a head
+   at their distance are ignored;
+3. in every segment, points that stand out from their surroundings (the nose's prominence,
+   measured against the same segment only, so that a wall or a torso behind does not count) are
+   nose-tip candidates, several per frame;
+4. each candidate is tried with several start rotations (yaw -60..60 deg): the mean face's inner
+   crop is placed with its nose tip there and aligned by Open3D's point-to-plane ICP with a Tukey
+   kernel; the alignment is scored against the depth map by visibility: the share of the face's
+   visible vertices that lie on the scan (inliers) less twice the share that lie in front of it,
+   in space the sensor saw to be empty (a face cannot be there);
+5. the best hypothesis wins when it clears `min_inlier_share` and `max_free_space_share`;
+   otherwise the frame has no face.
+
+The face region given to the fitter is then the scan around the hypothesis's nose tip, cut by
+the model's own crop rule in the model's frame (so a turned face keeps its far cheek).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import backproject
+from .depth import MIN_VALID_PIXELS, DepthMap
+from .pose import MODEL_TO_CAMERA, Pose, rotation_matrix
+
+MAX_FACE_DEPTH_MM = 3000.0   # a face further away has too few pixels to fit (and 7999 = saturated)
+MIN_FACE_DEPTH_MM = 250.0
+JUMP_MIN_MM = 15.0           # a depth step larger than this (or JUMP_PX pixel footprints) between
+JUMP_PX = 8.0                # neighbours is a discontinuity: another surface, not the same one
+FACE_RADIUS_MM = 90.0        # ter Haar and Veltkamp used 100 mm; inside the model crop (100 mm)
+FACE_DEPTH_MM = 60.0         # and at most this far behind the nose tip, in the face's own frame
+NOSE_CONTEXT_MM = 20.0       # Gaussian sigma of the surroundings the nose tip must stand out from
+NOSE_SPACING_MM = 30.0       # candidates closer than this are one candidate
+NEARNESS_WINDOW_MM = 60.0    # nearness is judged against the nearest point this close around
+NOSE_NEARNESS = 0.5          # prominence traded per mm behind that nearest point
+MIN_PROMINENCE_MM = 1.5
+TARGET_RADIUS_MM = 140.0    # scan kept around a candidate for its alignment
+# Ranking (measured on ../shared/data/kinect2-faces with the ICT mean face, 108 frames): the share
+# of visible vertices within TIGHT_INLIER_MM ranks the right placement first on 74 % of frames,
+# because a rigid mean face fits a round skull under hair about as well as a face; adding the
+# candidate's prominence (a nose stands out 15-30 mm, a tuft of hair 5-10 mm) raises it to 85 %
+# (94 % within 8 px), and the full fit of the winner refines the rest.
+TIGHT_INLIER_MM = 3.0
+PROMINENCE_WEIGHT = 0.2
+PROMINENCE_FULL_MM = 25.0
+
+
+@dataclass(frozen=True)
+class LocaliseOptions:
+    """How hard the localiser looks, and when it says "no face".
+
+    max_candidates : nose-tip candidates verified, most prominent first
+    yaw_starts_deg : start rotations tried for each candidate
+    inlier_mm : a visible model vertex within this of the scan's depth is an inlier
+    free_space_mm : one more than this in front of the scan lies in space the sensor saw empty
+        (real faces differ from the mean face by up to ~10 mm, an open mouth by more)
+    min_inlier_share, max_free_space_share : the best hypothesis must clear both to be a face
+    """
+
+    max_candidates: int = 6
+    yaw_starts_deg: tuple = (0.0, -30.0, 30.0, -60.0, 60.0)
+    inlier_mm: float = 6.0
+    free_space_mm: float = 15.0
+    min_inlier_share: float = 0.5
+    max_free_space_share: float = 0.15
+    face_radius_mm: float = FACE_RADIUS_MM
+    face_depth_mm: float = FACE_DEPTH_MM
+
+
+@dataclass(frozen=True)
+class Hypothesis:
+    """One verified guess: where the nose is and how the mean face sits there.
+
+    nose_px : the candidate's pixel (u, v) in the frame given to `localise`
+    start_yaw_deg : the start rotation the alignment began from
+    pose : the mean face's pose after the quick alignment (scale 1)
+    inlier_share, free_space_share : shares of the face's visible vertices on the scan (within
+        inlier_mm) and in front of it (free_space_mm)
+    score : what ranks hypotheses (see `_Verifier.hypothesis`)
+    """
+
+    nose_px: tuple
+    start_yaw_deg: float
+    pose: Pose
+    inlier_share: float
+    free_space_share: float
+    score: float
+
+    def to_dict(self) -> dict:
+        return {"nose_px": [float(x) for x in self.nose_px], "start_yaw_deg": self.start_yaw_deg,
+                "pose": self.pose.to_dict(), "inlier_share": self.inlier_share,
+                "free_space_share": self.free_space_share, "score": self.score}
+
+
+@dataclass(frozen=True)
+class Localisation:
+    """What `localise` found: the hypotheses (best first), whether the best is a face, why not,
+    and the face region cut from the frame (None when there is no face)."""
+
+    hypotheses: tuple
+    found: bool
+    reasons: tuple
+    face: DepthMap | None
+    candidates: int
+    segments: int
+
+    @property
+    def best(self) -> Hypothesis | None:
+        return self.hypotheses[0] if self.hypotheses else None
+
+    def to_dict(self) -> dict:
+        return {"found": self.found, "reasons": list(self.reasons), "candidates": self.candidates,
+                "segments": self.segments,
+                "best": self.best.to_dict() if self.best else None,
+                "face_region_px": (None if self.face is None else
+                                   [*self.face.offset, self.face.shape[1], self.face.shape[0]])}
+
+
+def jump_mm(depth_mm: np.ndarray, fx: float) -> np.ndarray:
+    """The depth step between neighbouring pixels above which they lie on different surfaces."""
+    return np.maximum(JUMP_MIN_MM, JUMP_PX * depth_mm / fx)
+
+
+def clean(depth: DepthMap) -> DepthMap:
+    """Drop depth no face can have and flying pixels: a pixel with fewer than three of its eight
+    neighbours at its own depth hangs between surfaces (mixed pixels at depth edges)."""
+    d = np.where((depth.depth_mm >= MIN_FACE_DEPTH_MM) & (depth.depth_mm <= MAX_FACE_DEPTH_MM),
+                 depth.depth_mm, 0.0)
+    valid = d > 0
+    limit = jump_mm(d, depth.intrinsics.fx)
+    padded = np.pad(d, 1)
+    h, w = d.shape
+    agree = np.zeros(d.shape, np.int8)
+    for dv in (-1, 0, 1):
+        for du in (-1, 0, 1):
+            if du == 0 and dv == 0:
+                continue
+            other = padded[1 + dv:1 + dv + h, 1 + du:1 + du + w]
+            agree += (other > 0) & (np.abs(other - d) <= limit)
+    return depth.with_depth(np.where(valid & (agree >= 3), d, 0.0))
+
+
+def segments(depth: DepthMap) -> tuple[np.ndarray, int]:
+    """Label smooth surfaces: 4-connected pixels whose depth steps stay below `jump_mm`.
+    Returns (labels (H, W) int, count); 0 = no depth or a discontinuity."""
+    from scipy.ndimage import label
+
+    d = depth.depth_mm
+    valid = d > 0
+    limit = jump_mm(d, depth.intrinsics.fx)
+    smooth = valid.copy()
+    step_u = np.abs(np.diff(d, axis=1)) > limit[:, 1:]
+    step_v = np.abs(np.diff(d, axis=0)) > limit[1:]
+    # A pixel next to a step belongs to neither side: cutting there separates the surfaces.
+    smooth[:, 1:] &= ~step_u
+    smooth[:, :-1] &= ~step_u
+    smooth[1:] &= ~step_v
+    smooth[:-1] &= ~step_v
+    return label(smooth)
+
+
+def nose_candidates(depth: DepthMap, labels: np.ndarray,
+                    max_candidates: int) -> list[tuple[float, int, int]]:
+    """(prominence mm, u, v) of the most prominent points of every head-sized segment, best
+    first. Prominence: the segment's mean depth around the point (Gaussian, NOSE_CONTEXT_MM)
+    minus the point's depth, less NOSE_NEARNESS per mm behind the nearest point close around
+    (hair on a forehead tilted forward, a chin on a bowed head stand out too, but lie further
+    back than the nose or are wider)."""
+    from scipy.ndimage import find_objects, gaussian_filter, maximum_filter, minimum_filter
+
+    fx = depth.intrinsics.fx
+    found = []
+    for index, box in enumerate(find_objects(labels), start=1):
+        if box is None:
+            continue
+        mask = labels[box] == index
+        d = np.where(mask, depth.depth_mm[box], 0.0)
+        z = float(np.median(d[mask]))
+        px_per_mm = fx / z
+        # A face is at least ~80 x 80 mm of one surface (less would be a hand, a lamp, a mug).
+        rows, cols = np.nonzero(mask)
+        if (np.ptp(cols) + 1) / px_per_mm < 80.0 or (np.ptp(rows) + 1) / px_per_mm < 80.0:
+            continue
+        if mask.sum() < 0.3 * (80.0 * px_per_mm) ** 2:
+            continue
+        sigma = NOSE_CONTEXT_MM * px_per_mm
+        # Outside the frame counts as missing (mode="constant"): a crop's edge is no nose.
+        support = gaussian_filter(mask.astype(float), sigma, mode="constant")
+        surroundings = gaussian_filter(d, sigma, mode="constant") / np.maximum(support, 1e-9)
+        window = max(3, int(round(2 * NEARNESS_WINDOW_MM * px_per_mm)) | 1)
+        nearest = minimum_filter(np.where(mask, d, np.inf), size=window)
+        score = surroundings - d - NOSE_NEARNESS * (d - nearest)
+        # Points with most of their surroundings missing lie on the rim (a profile's nose does
+        # too, but the start rotations of other candidates reach it).
+        score[~mask | (support < 0.4)] = -np.inf
+        # Nor is the frame's edge: what lies beyond it is unknown, not background.
+        edge = int(np.ceil(sigma))
+        rows0, cols0 = box[0].start, box[1].start
+        h, w = depth.shape
+        score[:max(edge - rows0, 0)] = -np.inf
+        score[:, :max(edge - cols0, 0)] = -np.inf
+        score[max(h - edge - rows0, 0):] = -np.inf
+        score[:, max(w - edge - cols0, 0):] = -np.inf
+        spacing = max(3, int(round(2 * NOSE_SPACING_MM * px_per_mm)) | 1)
+        peaks = (score == maximum_filter(score, size=spacing)) & (score > MIN_PROMINENCE_MM)
+        for v, u in zip(*np.nonzero(peaks)):
+            found.append((float(score[v, u]), int(u + box[1].start), int(v + box[0].start)))
+    found.sort(reverse=True)
+    return found[:max_candidates]
+
+
+class _Verifier:
+    """Aligns the mean face's inner crop at a candidate and scores it against the depth map."""
+
+    def __init__(self, depth: DepthMap, model, options: LocaliseOptions):
+        from .mesh import vertex_normals
+
+        self.depth = depth
+        self.options = options
+        inner = np.flatnonzero(model.regions["inner_face"])
+        stride = max(1, len(inner) // 400)
+        normals = vertex_normals(model.mean, model.triangles)
+        self.vertices = model.mean[inner[::stride]] @ MODEL_TO_CAMERA.T   # camera axes, unposed
+        self.vertex_normals = normals[inner[::stride]] @ MODEL_TO_CAMERA.T
+        self.tip = model.mean[model.nose_tip] @ MODEL_TO_CAMERA.T
+        self._targets = {}
+
+    def _target(self, u: int, v: int):
+        """The scan around pixel (u, v) as an Open3D cloud with grid normals (within
+        TARGET_RADIUS_MM, thinned to ~4000 points), built once per candidate for every yaw."""
+        import open3d as o3d
+
+        from .fitting.surface import ScanSurface
+
+        if (u, v) in self._targets:
+            return self._targets[(u, v)]
+        k = self.depth.intrinsics
+        z = self.depth.depth_mm[v, u]
+        tip = backproject(k, np.array([u]), np.array([v]), np.array([z]))[0]
+        # Only the window that can hold points within the radius: the surface's smoothing and
+        # normals cost per pixel, and a 640x480 frame is mostly not this face.
+        r = int(np.ceil(TARGET_RADIUS_MM * k.fx / max(z - TARGET_RADIUS_MM, 100.0)))
+        h, w = self.depth.shape
+        x0, y0 = max(u - r, 0), max(v - r, 0)
+        window = self.depth.crop(x0, y0, min(u + r + 1, w) - x0, min(v + r + 1, h) - y0)
+        points, normals = ScanSurface(window).point_cloud()
+        near = np.sum((points - tip) ** 2, axis=1) < TARGET_RADIUS_MM ** 2
+        target = None
+        if near.sum() >= MIN_VALID_PIXELS:
+            stride = max(1, int(np.ceil(near.sum() / 4000)))
+            target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[near][::stride]))
+            target.normals = o3d.utility.Vector3dVector(normals[near][::stride])
+        self._targets[(u, v)] = (tip, target)
+        return tip, target
+
+    def hypothesis(self, u: int, v: int, yaw_deg: float, prominence_mm: float) -> Hypothesis | None:
+        """Align the mean face with its nose tip at pixel (u, v), turned by yaw_deg, and score it:
+        the share of visible vertices within TIGHT_INLIER_MM of the scan, less the shares in
+        free space and off the scan (a real face's visible vertices all land on depth), plus
+        PROMINENCE_WEIGHT for a candidate that stands out like a nose."""
+        import open3d as o3d
+
+        tip, target = self._target(u, v)
+        if target is None:
+            return None
+        source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.vertices))
+        rotation = rotation_matrix(0.0, yaw_deg, 0.0)
+        transform = np.eye(4)
+        transform[:3, :3] = rotation
+        transform[:3, 3] = tip - rotation @ self.tip
+        registration = o3d.pipelines.registration
+        for distance, iterations in ((25.0, 15), (10.0, 10)):
+            result = registration.registration_icp(
+                source, target, distance, transform,
+                registration.TransformationEstimationPointToPlane(registration.TukeyLoss(k=distance / 2)),
+                registration.ICPConvergenceCriteria(1e-3, 1e-3, iterations))
+            transform = np.asarray(result.transformation)
+        shares = self.visibility(transform[:3, :3], transform[:3, 3])
+        score = (shares["tight"] - shares["free"] - shares["unseen"]
+                 + PROMINENCE_WEIGHT * min(prominence_mm, PROMINENCE_FULL_MM) / PROMINENCE_FULL_MM)
+        pose = Pose.from_rotation(transform[:3, :3], transform[:3, 3], 1.0)
+        return Hypothesis((float(u), float(v)), float(yaw_deg), pose, shares["inlier"],
+                          shares["free"], float(score))
+
+    def visibility(self, rotation: np.ndarray, translation: np.ndarray) -> dict:
+        """Shares of the posed face's camera-facing vertices that lie on the scan (within
+        inlier_mm, and within TIGHT_INLIER_MM), in front of it by more than free_space_mm (in
+        space the sensor saw empty), and off the scan (outside the frame or on a hole)."""
+        x = self.vertices @ rotation.T + translation
+        n = self.vertex_normals @ rotation.T
+        facing = np.sum(n * x, axis=1) < 0
+        if facing.sum() == 0:
+            return {"inlier": 0.0, "tight": 0.0, "free": 1.0, "unseen": 1.0}
+        k = self.depth.intrinsics
+        h, w = self.depth.shape
+        z = np.maximum(x[:, 2], 1e-6)
+        u = np.round(k.fx * x[:, 0] / z + k.cx).astype(int)
+        v = np.round(k.fy * x[:, 1] / z + k.cy).astype(int)
+        inside = facing & (x[:, 2] > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        scan = np.zeros(len(x))
+        scan[inside] = self.depth.depth_mm[v[inside], u[inside]]
+        seen = inside & (scan > 0)
+        gap = np.abs(x[:, 2] - scan)
+        n_facing = facing.sum()
+        return {"inlier": float((seen & (gap <= self.options.inlier_mm)).sum() / n_facing),
+                "tight": float((seen & (gap <= TIGHT_INLIER_MM)).sum() / n_facing),
+                "free": float((seen & (x[:, 2] < scan - self.options.free_space_mm)).sum() / n_facing),
+                "unseen": float((facing & ~seen).sum() / n_facing)}
+
+
+def localise(depth: DepthMap, model, options: LocaliseOptions = LocaliseOptions()) -> Localisation:
+    """Find the face of `model`'s kind on a depth map (a whole frame, a crop, a band).
+
+    Returns a Localisation; `.found` says whether a face was verified, `.reasons` why not,
+    `.face` is the face region (a cropped DepthMap in the same camera) and `.best.pose` the
+    mean face's pose there, the start of a fit.
+    """
+    cleaned = clean(depth)
+    labels, n_segments = segments(cleaned)
+    candidates = nose_candidates(cleaned, labels, options.max_candidates)
+    if not candidates:
+        return Localisation((), False, ("no surface of a head's size stands out like a nose",),
+                            None, 0, n_segments)
+    verifier = _Verifier(cleaned, model, options)
+    hypotheses = []
+    for prominence, u, v in candidates:
+        for yaw in options.yaw_starts_deg:
+            h = verifier.hypothesis(u, v, yaw, prominence)
+            if h is not None:
+                hypotheses.append(h)
+    hypotheses.sort(key=lambda h: h.score, reverse=True)
+    hypotheses = tuple(hypotheses)
+    reasons = []
+    best = hypotheses[0] if hypotheses else None
+    if best is None:
+        reasons.append("no candidate had enough depth around it for a face")
+    else:
+        if best.inlier_share < options.min_inlier_share:
+            reasons.append(f"the best alignment of the mean face puts only {100 * best.inlier_share:.0f} % "
+                           f"of it on the scan (a face: >= {100 * options.min_inlier_share:.0f} %)")
+        if best.free_space_share > options.max_free_space_share:
+            reasons.append(f"{100 * best.free_space_share:.0f} % of the aligned mean face lies in front "
+                           f"of the scan, where the sensor saw nothing (a face: <= "
+                           f"{100 * options.max_free_space_share:.0f} %)")
+    face = None
+    if best is not None and not reasons:
+        face = face_region(cleaned, model, best.pose, options)
+        if face is None:
+            reasons.append("too few pixels around the nose tip for a face")
+    return Localisation(hypotheses, not reasons, tuple(reasons), face, len(candidates), n_segments)
+
+
+def face_region(depth: DepthMap, model, pose: Pose, options: LocaliseOptions = LocaliseOptions(),
+                margin_px: int = 4) -> DepthMap | None:
+    """The scan pixels within face_radius_mm of the posed nose tip and at most face_depth_mm
+    behind it along the face's own axis (the model crop's rule, so both cover the same face),
+    cropped to their bounding box. None if fewer than MIN_VALID_PIXELS remain."""
+    k = depth.intrinsics
+    tip_cam = pose.apply(model.mean[[model.nose_tip]])[0]
+    u0, v0 = k.fx * tip_cam[0] / tip_cam[2] + k.cx, k.fy * tip_cam[1] / tip_cam[2] + k.cy
+    r = options.face_radius_mm * k.fx / max(tip_cam[2] - options.face_radius_mm, 100.0)
+    h, w = depth.shape
+    window = np.zeros(depth.shape, bool)
+    window[max(int(v0 - r), 0):max(int(v0 + r + 2), 0), max(int(u0 - r), 0):max(int(u0 + r + 2), 0)] = True
+    vv, uu = np.nonzero(depth.valid & window)
+    points = backproject(k, uu, vv, depth.depth_mm[vv, uu])
+    # Back into the (unscaled) model frame: q = (R B)^T (p - t).
+    q = (points - np.asarray(pose.translation_mm)) @ (pose.rotation @ MODEL_TO_CAMERA)
+    tip = model.mean[model.nose_tip]
+    inside = ((np.linalg.norm(q - tip, axis=1) <= options.face_radius_mm)
+              & (tip[2] - q[:, 2] <= options.face_depth_mm))
+    if inside.sum() < MIN_VALID_PIXELS:
+        return None
+    mask = np.zeros(depth.shape, bool)
+    mask[vv[inside], uu[inside]] = True
+    rows, cols = vv[inside], uu[inside]
+    x0, x1 = max(cols.min() - margin_px, 0), min(cols.max() + margin_px + 1, w)
+    y0, y1 = max(rows.min() - margin_px, 0), min(rows.max() + margin_px + 1, h)
+    return depth.with_depth(np.where(mask, depth.depth_mm, 0.0)).crop(x0, y0, x1 - x0, y1 - y0)

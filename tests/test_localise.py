@@ -1,0 +1,105 @@
+"""Finding the face: synthetic frames with traps, real Kinect v2 crops near their labels, the
+real PCL Kinect v1 frame (person with torso), and frames without a face."""
+import json
+
+import numpy as np
+import pytest
+
+from pointface.camera import KINECT_V1, load_intrinsics_json, project
+from pointface.depth import DepthMap, check_depth_map, load_depth
+from pointface.fitting import FitOptions, fit
+from pointface.localise import clean, localise, segments
+
+from conftest import SHARED
+
+KINECT2 = SHARED / "data" / "kinect2-faces"
+PCL = SHARED / "data" / "pcl-person-kinect1" / "person_depth_mm.png"
+
+
+def _nose_px(model, pose):
+    return project(KINECT_V1, pose.apply(model.mean[[model.nose_tip]]))[0]
+
+
+def test_face_region_holds_the_nose(procedural_model, synthetic_scan):
+    scan, truth = synthetic_scan
+    found = localise(DepthMap(check_depth_map(scan), KINECT_V1), procedural_model)
+    assert found.found, found.reasons
+    u, v = truth["landmarks_px"]["nose_tip"]
+    ox, oy = found.face.offset
+    assert 0 <= u - ox < found.face.shape[1] and 0 <= v - oy < found.face.shape[0]
+    assert 3000 < found.face.valid.sum() < 30000  # a face at 0.75 m is ~115 x 155 px
+    assert np.hypot(*(_nose_px(procedural_model, found.best.pose) - [u, v])) < 8
+
+
+def test_nose_is_found_when_hair_is_nearer_than_the_nose(procedural_model):
+    """A head tilted back under 15 mm of hair: the hair on the forehead is the nearest point of
+    the scan, yet the verified hypothesis puts the nose where it is."""
+    from pointface.pose import Pose
+    from pointface.synth import random_pose, synthesize
+
+    coefficients = np.zeros(procedural_model.n_components)
+    base = random_pose(procedural_model, procedural_model.instance(coefficients), KINECT_V1,
+                       np.random.default_rng(0))
+    scan, truth = synthesize(procedural_model, rng=np.random.default_rng(5), coefficients=coefficients,
+                             pose=Pose((15.0, 0.0, 0.0), base.translation_mm, 1.0), hair_mm=15.0)
+    depth = DepthMap(check_depth_map(scan), KINECT_V1)
+    tip = np.array(truth["landmarks_px"]["nose_tip"])
+    nearest = np.unravel_index(np.argmin(np.where(depth.valid, depth.depth_mm, np.inf)), depth.shape)
+    assert np.hypot(*(np.array(nearest[::-1]) - tip)) > 30  # the trap is real
+    found = localise(depth, procedural_model)
+    assert found.found and np.hypot(*(_nose_px(procedural_model, found.best.pose) - tip)) < 8
+
+
+def test_flying_pixels_are_cleaned_and_surfaces_cut_at_depth_steps():
+    d = np.zeros((60, 80))
+    d[:, :40] = 800.0
+    d[:, 40:] = 1500.0
+    d[30, 40] = 1150.0  # a mixed pixel between the two
+    depth = clean(DepthMap(d, KINECT_V1))
+    assert depth.depth_mm[30, 40] == 0 and depth.depth_mm[30, 10] == 800
+    labels, n = segments(depth)
+    assert n == 2 and labels[5, 5] != labels[5, 70]
+
+
+@pytest.mark.skipif(not KINECT2.exists(), reason="../shared/data/kinect2-faces is absent")
+@pytest.mark.parametrize("frame", ["person01/07.png", "person03/24.png", "person05/33.png"])
+def test_real_kinect2_frame_is_fitted_near_its_labelled_nose(ict_model, frame):
+    path = KINECT2 / frame
+    k = load_intrinsics_json(path.with_name(path.stem + ".intrinsics.json"))
+    depth = load_depth(path, k)
+    label = json.loads(path.with_name(path.stem + ".landmarks.json").read_text())["nose_tip"]
+    result = fit(depth, ict_model, FitOptions(components=20))
+    assert result.localisation["found"]
+    nose = result.pose.apply(ict_model.instance(result.shape_coefficients)[[ict_model.nose_tip]])[0]
+    u, v = int(label[0]), int(label[1])
+    window = depth.depth_mm[v - 1:v + 2, u - 1:u + 2]
+    from pointface.camera import backproject
+
+    target = backproject(k, np.array([label[0]]), np.array([label[1]]),
+                         np.array([np.median(window[window > 0])]))[0]
+    assert np.linalg.norm(nose - target) < 10.0
+
+
+@pytest.mark.skipif(not PCL.exists(), reason="../shared/data/pcl-person-kinect1 is absent")
+def test_real_kinect1_person_frame_is_not_fitted_on_the_shoulder(procedural_model):
+    """A seated person, head in profile: the fit once landed on the shoulder with exit 0. Now
+    either the head is fitted or the frame is refused; the shoulder never passes as a face."""
+    k = load_intrinsics_json(PCL.with_name(PCL.stem + ".intrinsics.json"))
+    result = fit(load_depth(PCL, k), procedural_model, FitOptions(components=20))
+    if result.ok:
+        u, v = project(k, result.pose.apply(procedural_model.mean[[procedural_model.nose_tip]]))[0]
+        assert 200 < u < 340 and 150 < v < 320  # the head, not the shoulder below it
+    else:
+        assert result.reasons
+
+
+@pytest.mark.parametrize("kind", ["wall", "ball", "torso", "room"])
+def test_non_faces_are_never_fitted_faces(procedural_model, kind):
+    from pointface.synth import synthesize_non_face
+
+    for seed in range(2):
+        scan = synthesize_non_face(kind, rng=np.random.default_rng(seed))
+        result = fit(DepthMap(check_depth_map(scan), KINECT_V1), procedural_model,
+                     FitOptions(components=20))
+        assert not result.ok and result.reasons
+        json.loads(result.to_json())  # strict JSON: no NaN even when nothing was fitted
