@@ -74,7 +74,7 @@ def run_faces(truth_name, truth_model, fit_name, fit_model, n, seed0):
         row = {"faces": truth_name, "fitted": fit_name, "scan": i, "camera": camera,
                "yaw_abs_deg": abs(truth["pose"]["rotation_deg"][1]),
                "nose_depth_mm": truth.get("nose_tip_mm", [0, 0, np.nan])[2],
-               "status": result.status, "fit_s": seconds,
+               "status": result.status, "fit_s": seconds, "reasons": "; ".join(result.reasons),
                "occluders": "+".join(n for n, on in (("fringe", scene.fringe_mm), ("beard", scene.beard_mm),
                                                       ("glasses", scene.glasses), ("hand", scene.hand)) if on)}
         if result.shape_coefficients:
@@ -85,7 +85,7 @@ def run_faces(truth_name, truth_model, fit_name, fit_model, n, seed0):
         rows.append(row)
         print(f"{truth_name}->{fit_name} {i:3d} {camera} yaw {row['yaw_abs_deg']:4.0f} "
               f"z {row['nose_depth_mm']:5.0f} {result.status:11s} rmse {row.get('shape_rmse_mm', np.nan):5.2f} "
-              f"surf {row.get('surface_rms_mm', np.nan):5.2f} {seconds:.2f} s {row['occluders']}", flush=True)
+              f"surf {row.get('surface_rms_mm', np.nan):5.2f} {seconds:.2f} s {row['occluders']} {row['reasons'][:90]}", flush=True)
     return pd.DataFrame(rows)
 
 
@@ -164,7 +164,7 @@ def main():
         f"(45-60 deg: {ict_ok[ict_ok.yaw_abs_deg > 45].shape_rmse_mm.median():.2f} mm); "
         f"{int((tables['ICT'].status != 'ok').sum())} of {len(tables['ICT'])} refused",
         f"- median fit_s (localisation and fit, 640x480 or 512x424 frames): ICT "
-        f"{tables["ICT"].fit_s.median():.2f} s, procedural {tables["procedural"].fit_s.median():.2f} s",
+        f"{tables['ICT'].fit_s.median():.2f} s, procedural {tables['procedural'].fit_s.median():.2f} s",
     ]
     text = (f"## Hard simulated frames\n\nMachine: {machine()}. Script: `benchmarks/hard_sim.py` "
             f"({n} frames per model).\n\n"

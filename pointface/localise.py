@@ -44,6 +44,10 @@ NEARNESS_WINDOW_MM = 60.0    # nearness is judged against the nearest point this
 NOSE_NEARNESS = 0.5          # prominence traded per mm behind that nearest point
 MIN_PROMINENCE_MM = 1.5
 TARGET_RADIUS_MM = 140.0    # scan kept around a candidate for its alignment
+# (distance mm, iterations, occluder margin mm) of the quick alignment's ICP stages
+ICP_STAGES = ((25.0, 15, 1e9), (10.0, 10, 8.0))
+OCCLUDED_FREE_SHARE = 0.3   # a hand or a beard may hide this much of a face before it counts against it
+MAX_OCCLUDED_SHARE = 0.6    # more hidden than this is no verified face
 # Ranking (measured on ../shared/data/kinect2-faces with the ICT mean face, 108 frames): the share
 # of visible vertices within TIGHT_INLIER_MM ranks the right placement first on 74 % of frames,
 # because a rigid mean face fits a round skull under hair about as well as a face; adding the
@@ -83,8 +87,9 @@ class Hypothesis:
     nose_px : the candidate's pixel (u, v) in the frame given to `localise`
     start_yaw_deg : the start rotation the alignment began from
     pose : the mean face's pose after the quick alignment (scale 1)
-    inlier_share, free_space_share : shares of the face's visible vertices on the scan (within
-        inlier_mm) and in front of it (free_space_mm)
+    inlier_share, free_space_share : shares of the face's visible, unoccluded vertices on the
+        scan (within inlier_mm) and in front of it (free_space_mm)
+    occluded_share : share of the visible vertices behind something nearer (hand, beard, hair)
     score : what ranks hypotheses (see `_Verifier.hypothesis`)
     """
 
@@ -94,32 +99,50 @@ class Hypothesis:
     inlier_share: float
     free_space_share: float
     score: float
+    occluded_share: float = 0.0
 
     def to_dict(self) -> dict:
         return {"nose_px": [float(x) for x in self.nose_px], "start_yaw_deg": self.start_yaw_deg,
                 "pose": self.pose.to_dict(), "inlier_share": self.inlier_share,
-                "free_space_share": self.free_space_share, "score": self.score}
+                "free_space_share": self.free_space_share, "occluded_share": self.occluded_share,
+                "score": self.score}
 
 
 @dataclass(frozen=True)
 class Localisation:
-    """What `localise` found: the hypotheses (best first), whether the best is a face, why not,
-    and the face region cut from the frame (None when there is no face)."""
+    """What `localise` found.
+
+    hypotheses : every verified guess, best score first
+    faces : the distinct hypotheses that pass the face test (at most `max_faces`, nose tips
+        NOSE_SPACING_MM apart), best first, each with its face region: (Hypothesis, DepthMap)
+    reasons : why there is no face (empty when `faces` is not)
+    frame : the cleaned frame the regions were cut from
+    """
 
     hypotheses: tuple
-    found: bool
+    faces: tuple
     reasons: tuple
-    face: DepthMap | None
+    frame: DepthMap | None
     candidates: int
     segments: int
 
     @property
+    def found(self) -> bool:
+        return bool(self.faces)
+
+    @property
     def best(self) -> Hypothesis | None:
+        if self.faces:
+            return self.faces[0][0]
         return self.hypotheses[0] if self.hypotheses else None
+
+    @property
+    def face(self) -> DepthMap | None:
+        return self.faces[0][1] if self.faces else None
 
     def to_dict(self) -> dict:
         return {"found": self.found, "reasons": list(self.reasons), "candidates": self.candidates,
-                "segments": self.segments,
+                "segments": self.segments, "face_hypotheses": len(self.faces),
                 "best": self.best.to_dict() if self.best else None,
                 "face_region_px": (None if self.face is None else
                                    [*self.face.offset, self.face.shape[1], self.face.shape[0]])}
@@ -235,10 +258,8 @@ class _Verifier:
         self._targets = {}
 
     def _target(self, u: int, v: int):
-        """The scan around pixel (u, v) as an Open3D cloud with grid normals (within
-        TARGET_RADIUS_MM, thinned to ~4000 points), built once per candidate for every yaw."""
-        import open3d as o3d
-
+        """The scan around pixel (u, v): points and grid normals within TARGET_RADIUS_MM, thinned
+        to ~4000, built once per candidate for every yaw; None when too few."""
         from .fitting.surface import ScanSurface
 
         if (u, v) in self._targets:
@@ -257,10 +278,20 @@ class _Verifier:
         target = None
         if near.sum() >= MIN_VALID_PIXELS:
             stride = max(1, int(np.ceil(near.sum() / 4000)))
-            target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[near][::stride]))
-            target.normals = o3d.utility.Vector3dVector(normals[near][::stride])
+            target = (points[near][::stride], normals[near][::stride])
         self._targets[(u, v)] = (tip, target)
         return tip, target
+
+    def _in_front(self, points: np.ndarray, transform: np.ndarray, margin_mm: float) -> np.ndarray:
+        """Which scan points lie more than margin_mm in front of the posed mean face (along the
+        nearest vertex's outward normal, within 40 mm of the face)."""
+        from scipy.spatial import cKDTree
+
+        x = self.vertices @ transform[:3, :3].T + transform[:3, 3]
+        n = self.vertex_normals @ transform[:3, :3].T
+        dist, nearest = cKDTree(x).query(points)
+        height = np.sum((points - x[nearest]) * n[nearest], axis=1)
+        return (height > margin_mm) & (dist < 40.0)
 
     def hypothesis(self, u: int, v: int, yaw_deg: float, prominence_mm: float) -> Hypothesis | None:
         """Align the mean face with its nose tip at pixel (u, v), turned by yaw_deg, and score it:
@@ -272,34 +303,48 @@ class _Verifier:
         tip, target = self._target(u, v)
         if target is None:
             return None
+        points, normals = target
         source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.vertices))
         rotation = rotation_matrix(0.0, yaw_deg, 0.0)
         transform = np.eye(4)
         transform[:3, :3] = rotation
         transform[:3, 3] = tip - rotation @ self.tip
         registration = o3d.pipelines.registration
-        for distance, iterations in ((25.0, 15), (10.0, 10)):
+        for distance, iterations, occluder_mm in ICP_STAGES:
+            # A hand, a beard or a fringe in front of the face pulls a symmetric ICP off it:
+            # scan points that far in front of the posed face are left out of each stage.
+            keep = ~self._in_front(points, transform, occluder_mm)
+            if keep.sum() < MIN_VALID_PIXELS:
+                break
+            cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[keep]))
+            cloud.normals = o3d.utility.Vector3dVector(normals[keep])
             result = registration.registration_icp(
-                source, target, distance, transform,
+                source, cloud, distance, transform,
                 registration.TransformationEstimationPointToPlane(registration.TukeyLoss(k=distance / 2)),
                 registration.ICPConvergenceCriteria(1e-3, 1e-3, iterations))
             transform = np.asarray(result.transformation)
         shares = self.visibility(transform[:3, :3], transform[:3, 3])
+        # Occluders (a hand, a beard) hide part of a face but must not hide most of it: a face
+        # placed behind a wall or a torso is "occluded" everywhere.
         score = (shares["tight"] - shares["free"] - shares["unseen"]
+                 - max(shares["occluded"] - OCCLUDED_FREE_SHARE, 0.0)
                  + PROMINENCE_WEIGHT * min(prominence_mm, PROMINENCE_FULL_MM) / PROMINENCE_FULL_MM)
         pose = Pose.from_rotation(transform[:3, :3], transform[:3, 3], 1.0)
         return Hypothesis((float(u), float(v)), float(yaw_deg), pose, shares["inlier"],
-                          shares["free"], float(score))
+                          shares["free"], float(score), shares["occluded"])
 
     def visibility(self, rotation: np.ndarray, translation: np.ndarray) -> dict:
-        """Shares of the posed face's camera-facing vertices that lie on the scan (within
-        inlier_mm, and within TIGHT_INLIER_MM), in front of it by more than free_space_mm (in
-        space the sensor saw empty), and off the scan (outside the frame or on a hole)."""
+        """Shares of the posed face's camera-facing vertices: off the scan (outside the frame or
+        on a hole: "unseen") and behind something nearer by more than inlier_mm (a hand, a
+        beard, hair: "occluded") and in front of the scan by more than free_space_mm (in space the
+        sensor saw empty: "free"), all of the facing vertices; and of the seen, unoccluded ones,
+        those within inlier_mm and TIGHT_INLIER_MM of the scan."""
         x = self.vertices @ rotation.T + translation
         n = self.vertex_normals @ rotation.T
         facing = np.sum(n * x, axis=1) < 0
-        if facing.sum() == 0:
-            return {"inlier": 0.0, "tight": 0.0, "free": 1.0, "unseen": 1.0}
+        n_facing = int(facing.sum())
+        if n_facing == 0:
+            return {"inlier": 0.0, "tight": 0.0, "free": 1.0, "unseen": 1.0, "occluded": 0.0}
         k = self.depth.intrinsics
         h, w = self.depth.shape
         z = np.maximum(x[:, 2], 1e-6)
@@ -309,27 +354,31 @@ class _Verifier:
         scan = np.zeros(len(x))
         scan[inside] = self.depth.depth_mm[v[inside], u[inside]]
         seen = inside & (scan > 0)
-        gap = np.abs(x[:, 2] - scan)
-        n_facing = facing.sum()
-        return {"inlier": float((seen & (gap <= self.options.inlier_mm)).sum() / n_facing),
-                "tight": float((seen & (gap <= TIGHT_INLIER_MM)).sum() / n_facing),
-                "free": float((seen & (x[:, 2] < scan - self.options.free_space_mm)).sum() / n_facing),
-                "unseen": float((facing & ~seen).sum() / n_facing)}
+        gap = x[:, 2] - scan                     # > 0: the scan is nearer than the face
+        occluded = seen & (gap > self.options.inlier_mm)
+        judged = seen & ~occluded
+        n_judged = max(int(judged.sum()), 1)
+        return {"inlier": float((judged & (np.abs(gap) <= self.options.inlier_mm)).sum() / n_judged),
+                "tight": float((judged & (np.abs(gap) <= TIGHT_INLIER_MM)).sum() / n_judged),
+                "free": float((judged & (gap < -self.options.free_space_mm)).sum() / n_facing),
+                "unseen": float((facing & ~seen).sum() / n_facing),
+                "occluded": float(occluded.sum() / n_facing)}
 
 
-def localise(depth: DepthMap, model, options: LocaliseOptions = LocaliseOptions()) -> Localisation:
-    """Find the face of `model`'s kind on a depth map (a whole frame, a crop, a band).
+def localise(depth: DepthMap, model, options: LocaliseOptions = LocaliseOptions(),
+             max_faces: int = 3) -> Localisation:
+    """Find faces of `model`'s kind on a depth map (a whole frame, a crop, a band).
 
     Returns a Localisation; `.found` says whether a face was verified, `.reasons` why not,
-    `.face` is the face region (a cropped DepthMap in the same camera) and `.best.pose` the
-    mean face's pose there, the start of a fit.
+    `.faces` the verified hypotheses with their face regions (cropped DepthMaps in the same
+    camera), best first: a fitter tries them in turn and keeps the first that fits plausibly.
     """
     cleaned = clean(depth)
     labels, n_segments = segments(cleaned)
     candidates = nose_candidates(cleaned, labels, options.max_candidates)
     if not candidates:
-        return Localisation((), False, ("no surface of a head's size stands out like a nose",),
-                            None, 0, n_segments)
+        return Localisation((), (), ("no surface of a head's size stands out like a nose",),
+                            cleaned, 0, n_segments)
     verifier = _Verifier(cleaned, model, options)
     hypotheses = []
     for prominence, u, v in candidates:
@@ -338,25 +387,38 @@ def localise(depth: DepthMap, model, options: LocaliseOptions = LocaliseOptions(
             if h is not None:
                 hypotheses.append(h)
     hypotheses.sort(key=lambda h: h.score, reverse=True)
-    hypotheses = tuple(hypotheses)
+    faces, tips = [], []
+    for h in hypotheses:
+        if len(faces) >= max_faces:
+            break
+        tip = h.pose.apply(model.mean[[model.nose_tip]])[0]
+        if _doubts(h, options) or any(np.linalg.norm(tip - t) < NOSE_SPACING_MM for t in tips):
+            continue
+        region = face_region(cleaned, model, h.pose, options)
+        if region is not None:
+            faces.append((h, region))
+            tips.append(tip)
+    reasons = ()
+    if not faces:
+        reasons = (("no candidate had enough depth around it for a face",) if not hypotheses
+                   else _doubts(hypotheses[0], options) or ("too few pixels around the nose tip for a face",))
+    return Localisation(tuple(hypotheses), tuple(faces), reasons, cleaned, len(candidates), n_segments)
+
+
+def _doubts(h: Hypothesis, options: LocaliseOptions) -> tuple:
+    """Why a hypothesis is no face (empty: it is one)."""
     reasons = []
-    best = hypotheses[0] if hypotheses else None
-    if best is None:
-        reasons.append("no candidate had enough depth around it for a face")
-    else:
-        if best.inlier_share < options.min_inlier_share:
-            reasons.append(f"the best alignment of the mean face puts only {100 * best.inlier_share:.0f} % "
-                           f"of it on the scan (a face: >= {100 * options.min_inlier_share:.0f} %)")
-        if best.free_space_share > options.max_free_space_share:
-            reasons.append(f"{100 * best.free_space_share:.0f} % of the aligned mean face lies in front "
-                           f"of the scan, where the sensor saw nothing (a face: <= "
-                           f"{100 * options.max_free_space_share:.0f} %)")
-    face = None
-    if best is not None and not reasons:
-        face = face_region(cleaned, model, best.pose, options)
-        if face is None:
-            reasons.append("too few pixels around the nose tip for a face")
-    return Localisation(hypotheses, not reasons, tuple(reasons), face, len(candidates), n_segments)
+    if h.inlier_share < options.min_inlier_share:
+        reasons.append(f"the best alignment of the mean face puts only {100 * h.inlier_share:.0f} % "
+                       f"of it on the scan (a face: >= {100 * options.min_inlier_share:.0f} %)")
+    if h.occluded_share > MAX_OCCLUDED_SHARE:
+        reasons.append(f"{100 * h.occluded_share:.0f} % of the aligned mean face lies behind "
+                       "nearer surfaces")
+    if h.free_space_share > options.max_free_space_share:
+        reasons.append(f"{100 * h.free_space_share:.0f} % of the aligned mean face lies in front "
+                       f"of the scan, where the sensor saw nothing (a face: <= "
+                       f"{100 * options.max_free_space_share:.0f} %)")
+    return tuple(reasons)
 
 
 def face_region(depth: DepthMap, model, pose: Pose, options: LocaliseOptions = LocaliseOptions(),

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -59,12 +60,31 @@ def fit_scan(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOp
         return FitResult(shape_coefficients=(), expression_coefficients=(), pose=pose, metrics={},
                          initial_metrics={}, timings={"fit_s": located_s, "localise_s": located_s},
                          status=STATUS_NO_FACE, reasons=found.reasons, **common), None
-    face = found.face
+    # The verified faces in turn, best first: a hand or a chair back can outscore a face in
+    # the quick alignment, the full fit's checks cannot be fooled as easily.
+    attempts = []
+    for i, (hypothesis, face) in enumerate(found.faces):
+        where = {**common["localisation"], "best": hypothesis.to_dict(), "face_hypothesis": i,
+                 "face_region_px": [*map(int, face.offset), face.shape[1], face.shape[0]]}
+        result = _fit_face(face, model, options, hypothesis.pose, range_mm, progress,
+                           {**common, "localisation": where}, start, located_s)
+        attempts.append((result, face))
+        if result.ok:
+            break
+    result, face = next(((r, f) for r, f in attempts if r.ok), attempts[0])
+    if len(attempts) > 1:
+        result = replace(result, convergence={**result.convergence, "face_hypotheses_fitted": len(attempts)},
+                         timings={**result.timings, "fit_s": time.perf_counter() - start})
+    return result, face
+
+
+def _fit_face(face, model, options, pose_start, range_mm, progress, common, start, located_s):
+    """ICP from the hypothesis, then the method, then the checks: one FitResult."""
     if range_mm is None:
         valid = face.depth_mm[face.valid]
         range_mm = float(max(valid.max() - valid.min(), 1.0))
     problem = FitProblem(face, model, options, range_mm)
-    pose0, icp_info = coarse_align(problem, found.best.pose)
+    pose0, icp_info = coarse_align(problem, pose_start)
     alpha0 = np.zeros(problem.components)
     initial = problem.metrics(pose0, alpha0)
     if options.method == "gauss-newton":
@@ -81,14 +101,12 @@ def fit_scan(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOp
                        "evaluations_per_phase": evaluations, "phases": list(options.phases)}
     metrics = problem.metrics(pose, alpha, beta)
     status, reasons, checks = assess(problem, pose, alpha, beta, icp_info["icp_fitness"])
-    fit_s = time.perf_counter() - start
-    result = FitResult(
+    return FitResult(
         shape_coefficients=tuple(float(a) for a in alpha),
         expression_coefficients=tuple(float(b) for b in beta),
         pose=pose, metrics=metrics, initial_metrics=initial,
-        timings={"fit_s": fit_s, "localise_s": located_s}, convergence=convergence,
-        status=status, reasons=reasons, checks=checks, **common)
-    return result, face
+        timings={"fit_s": time.perf_counter() - start, "localise_s": located_s},
+        convergence=convergence, status=status, reasons=reasons, checks=checks, **common)
 
 
 def fitted_mesh(result: FitResult, model: MorphableModel) -> tuple[np.ndarray, np.ndarray]:
