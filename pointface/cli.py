@@ -175,8 +175,9 @@ def cli():
 @click.argument("scan", type=click.Path(dir_okay=False, path_type=Path))
 @_model_option
 @_fit_options
-@click.option("--expression", is_flag=True,
-              help="Also fit expression coefficients (models that have them; gauss-newton).")
+@click.option("--expression/--no-expression", default=None,
+              help="Fit expression coefficients apart from identity (default: whenever the "
+                   "model has them and the method is gauss-newton).")
 @click.option("--landmarks", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="JSON with reference points {\"nose_tip\": [u, v], ...} in scan pixels "
                    "(a synth .truth.json works), weighted into the error (thesis eq. 7.2).")
@@ -191,8 +192,9 @@ def cli():
 @click.option("--plot", type=click.Path(dir_okay=False, path_type=Path),
               help="Write a PNG: scan | fitted depth | residual heat map (mm).")
 @click.option("--keep-failed", is_flag=True,
-              help="Write --json/--mesh/--plot even when no face was found or the fit is "
-                   "implausible (the exit status is still 3).")
+              help="Write --json (with status and reasons) also when no face was found or the "
+                   "fit is implausible, and --mesh/--plot when there was a fit at all (the exit "
+                   "status is still 3).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars and no summary.")
 def fit(scan, model_path, intrinsics, method, components, near, far, band, roi, median, seed,
         expression, landmarks, landmark_weight, evaluations, json_path, mesh, plot, keep_failed,
@@ -212,7 +214,7 @@ def fit(scan, model_path, intrinsics, method, components, near, far, band, roi, 
 
     \b
     Examples:
-      pointface fit data/kinect2/person01_00.png
+      pointface fit data/kinect2-faces/person01_07.png
       pointface fit scan.png --model 01_MorphableModel.mat --components 10 \\
           --json fit.json --mesh fit.ply --plot fit.png
       pointface fit scan.npy --method crs2 --seed 3 --intrinsics 525,525,319.5,239.5
@@ -458,10 +460,11 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
     model_path, settings = _gallery_fit_settings(gallery, model_path, method, components, seed)
     model = load_model(model_path)
     gallery.check_model(model.fingerprint)
-    todo, shas = [], {}
+    todo, shas, missing = [], {}, 0
     for path in scans:
         if not path.exists():
             click.echo(f"pointface: skipped {path}: file not found", err=True)
+            missing += 1
             continue
         sha = file_sha256(path)
         if gallery.has_scan(person, sha) or sha in shas.values():
@@ -492,7 +495,7 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
         else:
             good.append((path, shas[path], result))
     if not good:
-        if todo:
+        if todo or missing == len(scans):  # something was asked and nothing could be stored
             click.echo(f"pointface: error: no scan of {person} could be fitted; gallery unchanged", err=True)
             sys.exit(EXIT_FIT_FAILED if refused else EXIT_BAD_INPUT)
         return
@@ -578,11 +581,13 @@ def identify(probes, db_path, model_path, intrinsics, method, components, near, 
                        + (f", best match {match.best}" if match.person is None else "") + f"{runner})")
     if json_path:
         if str(json_path) == "-":
-            click.echo(json.dumps(out, indent=2))
+            from .fitting.result import finite
+
+            click.echo(json.dumps(finite(out), indent=2, allow_nan=False))
         else:
             _write_json(json_path, out)
-    if failed and not out:
-        sys.exit(2)
+    if not any(o["status"] == "ok" for o in out):  # nobody could be identified
+        sys.exit(EXIT_FIT_FAILED if out else EXIT_BAD_INPUT)
 
 
 @cli.group(context_settings=CONTEXT)

@@ -59,7 +59,13 @@ def fit_people(model, people, scans, fit_options, *, seed=0, hair_mm=0.0, progre
     for person, s, depth, truth in synthetic_people(model, people, scans, seed=seed, hair_mm=hair_mm):
         face = preprocess(DepthMap(check_depth_map(depth, source=f"{person}/{s}"), KINECT_V1))
         result = fit(face, model, fit_options)
-        rows.append({"person": person, "scan": s, "coefficients": np.array(result.shape_coefficients),
+        if not result.ok:  # a refused fit has no identity to classify; counted by the caller
+            rows.append({"person": person, "scan": s, "status": result.status,
+                         "coefficients": None, "delta_r_percent": np.nan, "shape_rmse_mm": np.nan,
+                         "fit_s": result.timings["fit_s"]})
+            continue
+        rows.append({"person": person, "scan": s, "status": result.status,
+                     "coefficients": np.array(result.shape_coefficients),
                      "delta_r_percent": result.metrics["relative_error_percent"],
                      "shape_rmse_mm": shape_rmse(model, result.shape_coefficients, truth["shape_coefficients"]),
                      "fit_s": result.timings["fit_s"]})

@@ -10,14 +10,17 @@ nearest point, the most prominent point) survives all of that, so:
    at their distance are ignored;
 3. in every segment, points that stand out from their surroundings (the nose's prominence,
    measured against the same segment only, so that a wall or a torso behind does not count) are
-   nose-tip candidates, several per frame;
+   nose-tip candidates; the `max_candidates` most prominent of the whole frame are verified;
 4. each candidate is tried with several start rotations (yaw -60..60 deg): the mean face's inner
    crop is placed with its nose tip there and aligned by Open3D's point-to-plane ICP with a Tukey
-   kernel; the alignment is scored against the depth map by visibility: the share of the face's
-   visible vertices that lie on the scan (inliers) less twice the share that lie in front of it,
-   in space the sensor saw to be empty (a face cannot be there);
-5. the best hypothesis wins when it clears `min_inlier_share` and `max_free_space_share`;
-   otherwise the frame has no face.
+   kernel (two stages; the second leaves out scan points well in front of the face: hands,
+   beards); the alignment is scored against the depth map by visibility: the share of the face's
+   seen, unoccluded vertices within TIGHT_INLIER_MM of the scan, less the shares that lie in front
+   of it in space the sensor saw to be empty (a face cannot be there), that land off the scan, and
+   that are hidden beyond OCCLUDED_FREE_SHARE, plus PROMINENCE_WEIGHT for a nose-like candidate;
+5. the distinct hypotheses that clear `min_inlier_share`, `max_free_space_share` and
+   MAX_OCCLUDED_SHARE are the faces, best first (the fitter tries up to three and keeps the first
+   that passes its own checks); none: the frame has no face.
 
 The face region given to the fitter is then the scan around the hypothesis's nose tip, cut by
 the model's own crop rule in the model's frame (so a turned face keeps its far cheek).
@@ -84,11 +87,11 @@ class LocaliseOptions:
 class Hypothesis:
     """One verified guess: where the nose is and how the mean face sits there.
 
-    nose_px : the candidate's pixel (u, v) in the frame given to `localise`
+    nose_px : the candidate's pixel (u, v) in the original scan (an ROI's offset added)
     start_yaw_deg : the start rotation the alignment began from
     pose : the mean face's pose after the quick alignment (scale 1)
-    inlier_share, free_space_share : shares of the face's visible, unoccluded vertices on the
-        scan (within inlier_mm) and in front of it (free_space_mm)
+    inlier_share : share of the face's seen, unoccluded vertices on the scan (within inlier_mm)
+    free_space_share : share of its camera-facing vertices in front of the scan (free_space_mm)
     occluded_share : share of the visible vertices behind something nearer (hand, beard, hair)
     score : what ranks hypotheses (see `_Verifier.hypothesis`)
     """
@@ -181,8 +184,10 @@ def segments(depth: DepthMap) -> tuple[np.ndarray, int]:
     valid = d > 0
     limit = jump_mm(d, depth.intrinsics.fx)
     smooth = valid.copy()
-    step_u = np.abs(np.diff(d, axis=1)) > limit[:, 1:]
-    step_v = np.abs(np.diff(d, axis=0)) > limit[1:]
+    # A step between two pixels with depth; a hole beside a pixel is no step (Kinect v1 shadows
+    # would otherwise fray every surface).
+    step_u = (np.abs(np.diff(d, axis=1)) > limit[:, 1:]) & valid[:, 1:] & valid[:, :-1]
+    step_v = (np.abs(np.diff(d, axis=0)) > limit[1:]) & valid[1:] & valid[:-1]
     # A pixel next to a step belongs to neither side: cutting there separates the surfaces.
     smooth[:, 1:] &= ~step_u
     smooth[:, :-1] &= ~step_u
@@ -330,7 +335,8 @@ class _Verifier:
                  - max(shares["occluded"] - OCCLUDED_FREE_SHARE, 0.0)
                  + PROMINENCE_WEIGHT * min(prominence_mm, PROMINENCE_FULL_MM) / PROMINENCE_FULL_MM)
         pose = Pose.from_rotation(transform[:3, :3], transform[:3, 3], 1.0)
-        return Hypothesis((float(u), float(v)), float(yaw_deg), pose, shares["inlier"],
+        ox, oy = self.depth.offset
+        return Hypothesis((float(u + ox), float(v + oy)), float(yaw_deg), pose, shares["inlier"],
                           shares["free"], float(score), shares["occluded"])
 
     def visibility(self, rotation: np.ndarray, translation: np.ndarray) -> dict:

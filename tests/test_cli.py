@@ -102,3 +102,23 @@ def test_model_info(runner):
     assert out.exit_code == 0
     info = json.loads(out.output)
     assert info["shape_components"] > 10 and "nose_tip" in info["landmarks"]
+
+
+def test_enrol_refuses_and_identify_says_no_face_for_a_faceless_scan(runner, tmp_path):
+    from pointface.synth import synthesize_non_face
+
+    db = str(tmp_path / "g.sqlite")
+    wall = write_png(tmp_path / "wall.png", synthesize_non_face("wall", rng=np.random.default_rng(4)))
+    out = runner.invoke(cli, ["enrol", "alice", str(wall), "--db", db])
+    assert out.exit_code == 3 and "refused" in out.output and "wall.png" in out.output
+    assert not (tmp_path / "g.sqlite").exists() or "alice" not in runner.invoke(
+        cli, ["gallery", "list", "--db", db]).output
+    for seed in (1, 2):
+        runner.invoke(cli, ["synth", str(tmp_path / f"a{seed}.png"), "--seed", str(seed),
+                            "--coefficients", "2,1,-1"])
+    assert runner.invoke(cli, ["enrol", "alice", str(tmp_path / "a1.png"), str(tmp_path / "a2.png"),
+                               "--db", db]).exit_code == 0
+    out = runner.invoke(cli, ["identify", str(wall), "--db", db, "--json", str(tmp_path / "o.json")])
+    assert out.exit_code == 3 and "no face" in out.output
+    answer = json.loads((tmp_path / "o.json").read_text())[0]
+    assert answer["person"] is None and answer["status"] != "ok"

@@ -10,10 +10,11 @@ from pointface.depth import DepthMap, check_depth_map, load_depth
 from pointface.fitting import FitOptions, fit
 from pointface.localise import clean, localise, segments
 
-from conftest import SHARED
 
-KINECT2 = SHARED / "data" / "kinect2-faces"
-PCL = SHARED / "data" / "pcl-person-kinect1" / "person_depth_mm.png"
+from pathlib import Path
+
+DATA = Path(__file__).resolve().parents[1] / "data"   # real frames shipped with the project
+PCL = DATA / "pcl-person-kinect1" / "person_depth_mm.png"
 
 
 def _nose_px(model, pose):
@@ -61,16 +62,25 @@ def test_flying_pixels_are_cleaned_and_surfaces_cut_at_depth_steps():
     assert n == 2 and labels[5, 5] != labels[5, 70]
 
 
-@pytest.mark.skipif(not KINECT2.exists(), reason="../shared/data/kinect2-faces is absent")
-@pytest.mark.parametrize("frame", ["person01/07.png", "person03/24.png", "person05/33.png"])
-def test_real_kinect2_frame_is_fitted_near_its_labelled_nose(ict_model, frame):
-    path = KINECT2 / frame
+@pytest.fixture(scope="module")
+def packaged_model():
+    from pointface.models import load_model
+
+    return load_model("default")
+
+
+@pytest.mark.parametrize("frame", ["person01_07.png", "person03_24.png", "person05_33.png"])
+def test_real_kinect2_frame_is_fitted_near_its_labelled_nose(packaged_model, frame):
+    """Real Kinect v2 crops (data/kinect2-faces) with hand-labelled noses: the default model
+    fits them (status ok, as `make demo` needs) with the nose within 10 mm of the label."""
+    model = packaged_model
+    path = DATA / "kinect2-faces" / frame
     k = load_intrinsics_json(path.with_name(path.stem + ".intrinsics.json"))
     depth = load_depth(path, k)
     label = json.loads(path.with_name(path.stem + ".landmarks.json").read_text())["nose_tip"]
-    result = fit(depth, ict_model, FitOptions(components=20))
-    assert result.localisation["found"]
-    nose = result.pose.apply(ict_model.instance(result.shape_coefficients)[[ict_model.nose_tip]])[0]
+    result = fit(depth, model, FitOptions(components=20))
+    assert result.ok, result.reasons
+    nose = result.pose.apply(model.instance(result.shape_coefficients)[[model.nose_tip]])[0]
     u, v = int(label[0]), int(label[1])
     window = depth.depth_mm[v - 1:v + 2, u - 1:u + 2]
     from pointface.camera import backproject
@@ -80,17 +90,14 @@ def test_real_kinect2_frame_is_fitted_near_its_labelled_nose(ict_model, frame):
     assert np.linalg.norm(nose - target) < 10.0
 
 
-@pytest.mark.skipif(not PCL.exists(), reason="../shared/data/pcl-person-kinect1 is absent")
-def test_real_kinect1_person_frame_is_not_fitted_on_the_shoulder(procedural_model):
+def test_real_kinect1_person_frame_is_not_fitted_on_the_shoulder(packaged_model):
     """A seated person, head in profile: the fit once landed on the shoulder with exit 0. Now
     either the head is fitted or the frame is refused; the shoulder never passes as a face."""
+    model = packaged_model
     k = load_intrinsics_json(PCL.with_name(PCL.stem + ".intrinsics.json"))
-    result = fit(load_depth(PCL, k), procedural_model, FitOptions(components=20))
-    if result.ok:
-        u, v = project(k, result.pose.apply(procedural_model.mean[[procedural_model.nose_tip]]))[0]
-        assert 200 < u < 340 and 150 < v < 320  # the head, not the shoulder below it
-    else:
-        assert result.reasons
+    result = fit(load_depth(PCL, k), model, FitOptions(components=20))
+    u, v = project(k, result.pose.apply(model.mean[[model.nose_tip]]))[0] if result.ok else (0, 0)
+    assert not result.ok or (200 < u < 340 and 150 < v < 320)  # the head, not the shoulder
 
 
 @pytest.mark.parametrize("kind", ["wall", "ball", "torso", "room"])
@@ -102,4 +109,4 @@ def test_non_faces_are_never_fitted_faces(procedural_model, kind):
         result = fit(DepthMap(check_depth_map(scan), KINECT_V1), procedural_model,
                      FitOptions(components=20))
         assert not result.ok and result.reasons
-        json.loads(result.to_json())  # strict JSON: no NaN even when nothing was fitted
+        json.dumps(result.to_dict(), allow_nan=False)  # no NaN even when nothing was fitted

@@ -13,7 +13,7 @@ from ..models import MorphableModel
 from ..pose import Pose
 from .icp import coarse_align
 from .problem import FitProblem
-from .quality import STATUS_NO_FACE, assess
+from .quality import STATUS_IMPLAUSIBLE, STATUS_NO_FACE, assess
 from .result import METHODS, FitOptions, FitResult
 
 
@@ -43,6 +43,9 @@ def fit_scan(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOp
         raise InputError(f"method {options.method!r}: choose one of {', '.join(METHODS)}")
     if options.components < 0:
         raise InputError(f"components must be >= 0, got {options.components}")
+    if options.expression is None:
+        options = replace(options, expression=bool(model.n_expressions)
+                          and options.method == "gauss-newton")
     if options.expression and model.n_expressions == 0:
         raise InputError(f"{model.source}: this model has no expression components")
     if options.method != "gauss-newton" and options.expression:
@@ -55,9 +58,8 @@ def fit_scan(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOp
     common = dict(method=options.method, model_name=model.name, model_path=model.source,
                   model_fingerprint=model.fingerprint, scan=depth.source,
                   camera=depth.intrinsics.to_dict(), localisation=found.to_dict())
-    if not found.found:
-        pose = found.best.pose if found.best else Pose()
-        return FitResult(shape_coefficients=(), expression_coefficients=(), pose=pose, metrics={},
+    if not found.found:  # no pose either: the best unverified guess stays in `localisation`
+        return FitResult(shape_coefficients=(), expression_coefficients=(), pose=Pose(), metrics={},
                          initial_metrics={}, timings={"fit_s": located_s, "localise_s": located_s},
                          status=STATUS_NO_FACE, reasons=found.reasons, **common), None
     # The verified faces in turn, best first: a hand or a chair back can outscore a face in
@@ -99,8 +101,15 @@ def _fit_face(face, model, options, pose_start, range_mm, progress, common, star
         beta = np.zeros(0)
         convergence = {**icp_info, "evaluations": int(sum(evaluations)),
                        "evaluations_per_phase": evaluations, "phases": list(options.phases)}
+    values = np.concatenate([[pose.scale], pose.translation_mm, pose.rotation_deg, alpha, beta])
+    if not np.all(np.isfinite(values)):  # nothing to render or check: a failed fit as it is
+        return FitResult(shape_coefficients=(), expression_coefficients=(), pose=Pose(), metrics={},
+                         initial_metrics=initial, timings={"fit_s": time.perf_counter() - start,
+                                                           "localise_s": located_s},
+                         convergence=convergence, status=STATUS_IMPLAUSIBLE,
+                         reasons=("the fit produced NaN or infinite values",), **common)
     metrics = problem.metrics(pose, alpha, beta)
-    status, reasons, checks = assess(problem, pose, alpha, beta, icp_info["icp_fitness"])
+    status, reasons, checks = assess(problem, pose, alpha, beta, icp_info["icp_fitness"], metrics)
     return FitResult(
         shape_coefficients=tuple(float(a) for a in alpha),
         expression_coefficients=tuple(float(b) for b in beta),

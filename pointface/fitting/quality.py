@@ -48,6 +48,22 @@ class QualityLimits:
     max_abs_coefficient: float = 10.0  # real faces beyond a 20-identity ICT subset reach 6-9 (kinect2-faces)
 
 
+REFERENCE_DEPTH_MM = 900.0  # the limits above hold as they are up to here (the real frames' range)
+
+
+def noise_factor(z_mm: float) -> float:
+    """How much noisier a Kinect v1 is at z_mm than at REFERENCE_DEPTH_MM (>= 1): axial noise
+    (Nguyen et al. 2012) and the disparity step's uniform error, both growing with z^2. Kinect v2
+    is less noisy far away, so the factor is an upper bound for it."""
+    from ..synth import BASELINE_MM, DISPARITY_FOCAL_PX, DISPARITY_STEP_PX, axial_noise_mm
+
+    def sigma(z):
+        step = z * z * DISPARITY_STEP_PX / (DISPARITY_FOCAL_PX * BASELINE_MM)
+        return float(axial_noise_mm(z)) + step / np.sqrt(12.0)
+
+    return float(max(1.0, sigma(z_mm) / sigma(REFERENCE_DEPTH_MM)))
+
+
 def _inner_face_residuals(problem, pose: Pose, alpha, beta):
     """Point-to-plane residuals (m,) of the visible, facing inner-face vertices that have a scan
     partner, the partner points (m, 3), and the count of visible vertices."""
@@ -75,16 +91,24 @@ def _smooth_surface_rms(points: np.ndarray) -> float:
     return float(np.sqrt(np.mean((a @ coef - z) ** 2)))
 
 
-def assess(problem, pose: Pose, alpha, beta, icp_fitness: float,
+def assess(problem, pose: Pose, alpha, beta, icp_fitness: float, metrics: dict,
            limits: QualityLimits = QualityLimits()) -> tuple[str, tuple, dict]:
-    """(status, reasons, checks) of a fitted pose and shape on its problem's scan."""
+    """(status, reasons, checks) of a fitted pose and shape (finite: the caller checks) on its
+    problem's scan, with the metrics `problem.metrics` gave for them."""
     r, points, n_visible = _inner_face_residuals(problem, pose, alpha, beta)
-    inliers = np.abs(r) <= limits.inlier_mm
+    # Residual limits grow with the sensor's noise beyond REFERENCE_DEPTH_MM (at 1.5 m a Kinect
+    # v1 is ~2.3x as noisy as at 0.9 m: a good fit there has residuals a near one would not).
+    z_nose = float(pose.apply(problem.model.mean[[problem.model.nose_tip]])[0, 2])
+    factor = noise_factor(z_nose)
+    inlier_mm = limits.inlier_mm * factor
+    max_residual_mm = limits.max_robust_residual_mm * factor
+    inliers = np.abs(r) <= inlier_mm
     # Scan points well in front of the face are occluders (hair, a hand, glasses): they neither
     # confirm nor refute it. Vertices with no scan partner (holes) count against it.
-    occluded = r < -limits.inlier_mm
+    occluded = r < -inlier_mm
     judged = max(n_visible - int(occluded.sum()), 1)
     checks = {"icp_fitness": float(icp_fitness), "visible_vertices": n_visible,
+              "noise_factor": factor,
               "occluded_share": float(occluded.sum() / max(n_visible, 1)),
               "inlier_share": float(inliers.sum() / judged)}
     reasons = []
@@ -98,7 +122,6 @@ def assess(problem, pose: Pose, alpha, beta, icp_fitness: float,
         checks["robust_residual_mm"] = None
         checks["face_to_smooth"] = None
         reasons.append("fewer than 20 of the face's vertices found the scan")
-    metrics = problem.metrics(pose, alpha, beta if len(beta) else None)
     checks["coverage"] = metrics["coverage"]
     rx, ry, rz = pose.rotation_deg
     checks["rotation_deg"] = [rx, ry, rz]
@@ -107,11 +130,11 @@ def assess(problem, pose: Pose, alpha, beta, icp_fitness: float,
 
     if checks["inlier_share"] < limits.min_inlier_share:
         reasons.append(f"only {100 * checks['inlier_share']:.0f} % of the face's visible, unoccluded "
-                       f"vertices lie within {limits.inlier_mm:g} mm of the scan "
+                       f"vertices lie within {inlier_mm:.1f} mm of the scan "
                        f"(>= {100 * limits.min_inlier_share:.0f} % needed)")
-    if checks["robust_residual_mm"] is not None and checks["robust_residual_mm"] > limits.max_robust_residual_mm:
+    if checks["robust_residual_mm"] is not None and checks["robust_residual_mm"] > max_residual_mm:
         reasons.append(f"robust residual {checks['robust_residual_mm']:.1f} mm "
-                       f"(at most {limits.max_robust_residual_mm:g} mm)")
+                       f"(at most {max_residual_mm:.1f} mm at this range)")
     if checks["face_to_smooth"] is not None and checks["face_to_smooth"] > limits.max_face_to_smooth:
         reasons.append(f"a smooth surface explains the scan about as well as the face "
                        f"(residual ratio {checks['face_to_smooth']:.2f}, a face <= "
@@ -127,8 +150,5 @@ def assess(problem, pose: Pose, alpha, beta, icp_fitness: float,
         reasons.append(f"implausible scale {pose.scale:.2f}")
     if checks["max_abs_coefficient"] > limits.max_abs_coefficient:
         reasons.append(f"a shape coefficient reached {checks['max_abs_coefficient']:.1f} sigma")
-    values = [pose.scale, *pose.translation_mm, *pose.rotation_deg, *alpha, *beta]
-    if not np.all(np.isfinite(values)):
-        reasons.append("the fit produced NaN or infinite values")
     return (STATUS_OK if not reasons else STATUS_IMPLAUSIBLE), tuple(reasons), checks
 

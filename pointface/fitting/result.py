@@ -17,7 +17,10 @@ class FitOptions:
 
     method : one of METHODS
     components : how many shape components to fit (the first N, in the model's order)
-    expression : also fit the model's expression coefficients (kept out of identity)
+    expression : also fit the model's expression coefficients (kept out of identity); None:
+        whenever the model has them and the method is gauss-newton (real faces smile, blink and
+        open their mouths: on real Kinect v2 frames fitting them moves the nose 4-10 mm nearer
+        its label)
     evaluations_per_phase : budget of each search phase (the thesis's best split: 4 x 250)
     phases : the search schedule, "pose" / "shape" phases in order
     bound_sigma : shape coefficients are searched within +-bound_sigma
@@ -31,7 +34,7 @@ class FitOptions:
 
     method: str = DEFAULT_METHOD
     components: int = 10
-    expression: bool = False
+    expression: bool | None = None
     evaluations_per_phase: int = 250
     phases: tuple = ("pose", "shape", "pose", "shape")
     bound_sigma: float = 3.0
@@ -79,7 +82,9 @@ class FitResult:
         return self
 
     def to_dict(self) -> dict:
-        return {
+        """Plain JSON-ready values; NaN and infinities (a metric of a fit that covered nothing)
+        become None, so that the JSON is strict."""
+        return finite({
             "scan": self.scan,
             "status": self.status,
             "reasons": list(self.reasons),
@@ -96,12 +101,11 @@ class FitResult:
             "checks": self.checks,
             "localisation": self.localisation,
             "camera": self.camera,
-        }
+        })
 
     def to_json(self, **kwargs) -> str:
         """Strict JSON (no NaN or infinity: a fit that made them is not ok, see quality.py)."""
-        return json.dumps(finite(self.to_dict()), indent=kwargs.pop("indent", 2), allow_nan=False,
-                          **kwargs)
+        return json.dumps(self.to_dict(), indent=kwargs.pop("indent", 2), allow_nan=False, **kwargs)
 
     @classmethod
     def from_dict(cls, d: dict) -> "FitResult":
@@ -129,6 +133,6 @@ def finite(value):
         return {k: finite(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [finite(v) for v in value]
-    if hasattr(value, "item") and not isinstance(value, (str, bytes)):  # numpy scalars
-        return finite(value.item())
+    if hasattr(value, "tolist") and not isinstance(value, (str, bytes)):  # numpy values
+        return finite(value.tolist())
     return value

@@ -1,6 +1,7 @@
 """Morphable models behind one type, with one small loader module per file layout."""
 from __future__ import annotations
 
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -41,7 +42,7 @@ def load_model(path=None) -> MorphableModel:
     elif path.suffix.lower() == ".npz":
         try:
             model = _from_npz(path, source=str(path))
-        except (OSError, KeyError, ValueError) as exc:
+        except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
             raise ModelError(f"{path}: not a pointface .npz model ({exc.__class__.__name__}: {exc})") from None
     else:
         raise ModelError(f"{path}: unknown model layout (expected .mat, .h5, .npz or an ICT folder)")
@@ -56,7 +57,7 @@ def procedural_model() -> MorphableModel:
     if cache.exists():
         try:
             return _from_npz(cache)
-        except (OSError, KeyError, ValueError):
+        except (OSError, KeyError, ValueError, zipfile.BadZipFile):
             pass  # a damaged cache is rebuilt below
     model = with_default_regions(procedural.build())
     _to_npz(model, cache)
@@ -91,8 +92,15 @@ def _from_npz(path: Path, source: str = "embedded") -> MorphableModel:
         landmarks = dict(zip(z["landmark_names"].tolist(), z["landmark_index"].tolist()))
         regions = (dict(zip(z["region_names"].tolist(), z["regions"])) if "regions" in z.files
                    else {})
-        name = str(z["name"]) if "name" in z.files else "pointface procedural default"
+        name = str(z["name"]) if "name" in z.files else (
+            "pointface procedural" if source == "embedded" else Path(path).stem)
+        expression = {}
+        if "expression_basis" in z.files:
+            expression = {"expression_basis": z["expression_basis"].astype(np.float64),
+                          "expression_sigma": z["expression_sigma"].astype(np.float64),
+                          "expression_names": tuple(z["expression_names"].tolist()),
+                          "expression_kind": str(z["expression_kind"])}
         return MorphableModel(name=name, mean=z["mean"].astype(np.float64),
                               basis=z["basis"].astype(np.float64), sigma=z["sigma"].astype(np.float64),
                               triangles=z["triangles"], landmarks=landmarks, regions=regions,
-                              source=source)
+                              source=source, **expression)

@@ -116,7 +116,9 @@ class Gallery:
         if settings and settings["model_fingerprint"] != fingerprint:
             raise GalleryError(f"{self.path}: the gallery was fitted with model "
                                f"{settings['model_path']} ({settings['model_fingerprint']}), not "
-                               f"this one ({fingerprint}); pass --model {settings['model_path']}")
+                               f"this one ({fingerprint}); pass --model {settings['model_path']}"
+                               + (" (galleries made before pointface 0.2 with the default model: "
+                                  "--model procedural)" if settings["model_path"] == "default" else ""))
 
     # ---- writing --------------------------------------------------------------------------
     def enrol(self, person: str, fits: list, settings: dict) -> tuple[int, list]:
