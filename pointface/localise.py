@@ -246,6 +246,19 @@ def nose_candidates(depth: DepthMap, labels: np.ndarray,
     return found[:max_candidates]
 
 
+def nose_prominence(face: DepthMap, point_mm: np.ndarray, radius_mm: float = 15.0) -> float:
+    """The largest prominence (mm) of a nose-tip candidate of the face region within radius_mm
+    of a camera-frame point (0 if none): is there a nose where a fit put one?"""
+    labels, _ = segments(face)
+    best = 0.0
+    for prominence, u, v in nose_candidates(face, labels, 5):
+        q = backproject(face.intrinsics, np.array([u]), np.array([v]),
+                        np.array([face.depth_mm[v, u]]))[0]
+        if np.linalg.norm(q - point_mm) <= radius_mm:
+            best = max(best, prominence)
+    return best
+
+
 class _Verifier:
     """Aligns the mean face's inner crop at a candidate and scores it against the depth map."""
 
