@@ -37,8 +37,9 @@ class PointfaceGroup(click.Group):
 def _model_option(f):
     return click.option("--model", "model_path", metavar="PATH", default=None,
                         help="Morphable model: BFM 2009 01_MorphableModel.mat, BFM 2017/2019 .h5, "
-                             "an ICT-FaceKit FaceXModel/ folder, or 'default' (the embedded "
-                             "synthetic model).")(f)
+                             "an ICT-FaceKit FaceXModel/ folder, a pointface .npz, 'default' (the "
+                             "shipped ICT-FaceKit subset: 20 identities, 3 blendshapes) or "
+                             "'procedural' (pointface's synthetic model).")(f)
 
 
 def _fit_options(f):
@@ -209,8 +210,8 @@ def fit(scan, model_path, intrinsics, method, components, near, far, band, roi, 
     error per pixel (delta_r, % of the depth range), the mean absolute and RMS depth error.
 
     \b
-    Exit status: 0 fitted; 2 bad input (one line naming the file); 3 no face found or no
-    plausible fit (the reasons are printed; nothing is written unless --keep-failed).
+    Exit status: 0 fitted; 2 bad input (one line naming the file); 3 no face found or
+    no plausible fit (the reasons are printed; nothing is written unless --keep-failed).
 
     \b
     Examples:

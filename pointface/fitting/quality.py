@@ -25,7 +25,9 @@ class QualityLimits:
     and on our simulator's faces and non-faces (walls, balls, torsos, rooms); see BENCHMARKS.md.
 
     inlier_mm : a visible inner-face vertex within this of the scan's surface is an inlier
-    min_inlier_share : of the visible inner-face vertices not hidden by an occluder
+    min_inlier_share : of the visible inner-face vertices with scan depth under them and not
+        hidden by an occluder
+    min_partner_share : of the visible inner-face vertices, those with scan depth under them
     max_robust_residual_mm : 1.4826 x the median absolute point-to-plane residual of the inliers
     max_face_to_smooth : the face's RMS residual over the smooth surface's (a quadric fitted to
         the same scan points); a face explains its nose, a quadric does not
@@ -37,7 +39,8 @@ class QualityLimits:
     # 0.53-0.99 (median 0.85), 0.22-0.72 (median 0.34), 1.1-2.6 mm (median 1.6). These limits
     # pass every fit within 10 mm of the labelled nose and none beyond 20 mm (face/smooth alone
     # rejects the three).
-    min_inlier_share: float = 0.6   # synthetic Kinect v1 scans with shadow holes: ~0.66
+    min_inlier_share: float = 0.6
+    min_partner_share: float = 0.3
     max_robust_residual_mm: float = 2.5
     max_face_to_smooth: float = 0.55
     min_icp_fitness: float = 0.4
@@ -102,13 +105,15 @@ def assess(problem, pose: Pose, alpha, beta, icp_fitness: float, metrics: dict,
     factor = noise_factor(z_nose)
     inlier_mm = limits.inlier_mm * factor
     max_residual_mm = limits.max_robust_residual_mm * factor
-    inliers = np.abs(r) <= inlier_mm
+    inliers = np.abs(r) <= inlier_mm  # r: the vertices with a scan partner only
     # Scan points well in front of the face are occluders (hair, a hand, glasses): they neither
-    # confirm nor refute it. Vertices with no scan partner (holes) count against it.
+    # confirm nor refute it; nor do holes (a Kinect v1's projector shadow beside a turned face
+    # takes a third of it), which only count in partner_share.
     occluded = r < -inlier_mm
-    judged = max(n_visible - int(occluded.sum()), 1)
+    judged = max(len(r) - int(occluded.sum()), 1)
     checks = {"icp_fitness": float(icp_fitness), "visible_vertices": n_visible,
               "noise_factor": factor,
+              "partner_share": float(len(r) / max(n_visible, 1)),
               "occluded_share": float(occluded.sum() / max(n_visible, 1)),
               "inlier_share": float(inliers.sum() / judged)}
     reasons = []
@@ -117,6 +122,7 @@ def assess(problem, pose: Pose, alpha, beta, icp_fitness: float, metrics: dict,
         checks["robust_residual_mm"] = float(1.4826 * np.median(np.abs(ri)))
         face_rms = float(np.sqrt(np.mean(ri ** 2)))
         smooth_rms = _smooth_surface_rms(points[inliers])
+        checks["face_rms_mm"], checks["smooth_rms_mm"] = face_rms, smooth_rms
         checks["face_to_smooth"] = face_rms / max(smooth_rms, 1e-6)
     else:
         checks["robust_residual_mm"] = None
@@ -128,6 +134,9 @@ def assess(problem, pose: Pose, alpha, beta, icp_fitness: float, metrics: dict,
     checks["scale"] = pose.scale
     checks["max_abs_coefficient"] = float(np.max(np.abs(alpha))) if len(alpha) else 0.0
 
+    if checks["partner_share"] < limits.min_partner_share:
+        reasons.append(f"only {100 * checks['partner_share']:.0f} % of the face's visible vertices "
+                       f"have scan depth under them (>= {100 * limits.min_partner_share:.0f} % needed)")
     if checks["inlier_share"] < limits.min_inlier_share:
         reasons.append(f"only {100 * checks['inlier_share']:.0f} % of the face's visible, unoccluded "
                        f"vertices lie within {inlier_mm:.1f} mm of the scan "
