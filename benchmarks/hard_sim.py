@@ -5,10 +5,11 @@ tables to BENCHMARKS.md.
 Usage: python benchmarks/hard_sim.py [--scans 100] [--quick]
 
 In-span: faces drawn from the fitted model itself (the best case), shape RMSE over the inner
-face after rigid alignment (evaluation.shape_rmse). Out of span: faces of the procedural default
-model fitted with ICT (and ICT faces fitted with the default model), both measured by surface
-distance: the RMS distance (mm) from the true inner face's vertices (camera frame) to the fitted
-mesh, the same measure for the in-span fits beside it. Non-faces: walls, balls, torsos without a
+face after rigid alignment (evaluation.shape_rmse). Out of span: ICT faces drawn from all 20
+identity modes fitted with the first 10 (the fitted model leaves 10 out), against ICT faces
+drawn from the first 10 only, fitted the same way (in span); both measured by surface distance:
+the RMS distance (mm) from the true inner face's vertices (camera frame) to the fitted mesh.
+Also the procedural model's heads fitted with ICT (another head geometry altogether). Non-faces: walls, balls, torsos without a
 head, empty rooms; every one must be refused.
 """
 from __future__ import annotations
@@ -50,11 +51,15 @@ def surface_rms(truth_model, truth, fitted_model, result) -> float:
     return float(np.sqrt(np.mean(d ** 2)))
 
 
-def frame(truth_model, seed, yaw_limit=60.0):
+def frame(truth_model, seed, yaw_limit=60.0, modes=None):
+    """A hard frame of a random face of truth_model (only its first `modes` components when
+    given)."""
     rng = np.random.default_rng(seed)
     camera = "kinect-v2" if seed % 2 else "kinect-v1"
     k = CAMERAS[camera]
     alpha = np.clip(rng.standard_normal(truth_model.n_components), -3, 3)
+    if modes is not None:
+        alpha[modes:] = 0.0
     shape = truth_model.instance(alpha)
     pose = random_pose(truth_model, shape, k, rng, nose_depth_mm=(500.0, 1500.0),
                        yaw_deg=(-yaw_limit, yaw_limit), pitch_deg=(-20.0, 20.0), roll_deg=(-15.0, 15.0))
@@ -64,12 +69,12 @@ def frame(truth_model, seed, yaw_limit=60.0):
     return DepthMap(check_depth_map(scan), k, f"sim{seed}"), truth, camera, scene
 
 
-def run_faces(truth_name, truth_model, fit_name, fit_model, n, seed0):
+def run_faces(truth_name, truth_model, fit_name, fit_model, n, seed0, components=20, modes=None):
     rows = []
     for i in range(n):
-        depth, truth, camera, scene = frame(truth_model, seed0 + i)
+        depth, truth, camera, scene = frame(truth_model, seed0 + i, modes=modes)
         start = time.perf_counter()
-        result = fit(depth, fit_model, FitOptions(components=20))
+        result = fit(depth, fit_model, FitOptions(components=components))
         seconds = time.perf_counter() - start
         row = {"faces": truth_name, "fitted": fit_name, "scan": i, "camera": camera,
                "yaw_abs_deg": abs(truth["pose"]["rotation_deg"][1]),
@@ -143,14 +148,19 @@ def main():
         sections.append(f"### {name} faces fitted with {name} (in span: the best case)\n\n"
                         + markdown_table(yaw_table(t)) + "\n\n" + markdown_table(depth_table(t)))
     span_rows = []
-    for truth_name, truth_model, fit_name, fit_model in (("procedural", default, "ICT", ict),
-                                                         ("ICT", ict, "procedural", default)):
-        t = run_faces(truth_name, truth_model, fit_name, fit_model, max(n // 2, 5), 8000)
-        t.to_csv(out / f"hard_sim_{truth_name}_by_{fit_name}.csv", index=False)
-        inspan = tables[fit_name]
+    half = max(n // 2, 5)
+    inside = run_faces("ICT, first 10 modes", ict, "ICT, 10 components", ict, half, 8000,
+                       components=10, modes=10)
+    cases = (("ICT, all 20 modes", ict, "ICT, 10 components", ict, 10, None, inside),
+             ("procedural", default, "ICT, 20 components", ict, 20, None, tables["ICT"]))
+    for truth_name, truth_model, fit_name, fit_model, components, modes, inspan in cases:
+        t = run_faces(truth_name, truth_model, fit_name, fit_model, half, 8000,
+                      components=components, modes=modes)
+        t.to_csv(out / f"hard_sim_span_{len(span_rows)}.csv", index=False)
         ok, ok_in = t[t.status == "ok"], inspan[inspan.status == "ok"]
         span_rows.append({"faces": truth_name, "fitted with": fit_name, "scans": len(t),
                           "ok": len(ok), "median surface RMS mm": round(float(ok.surface_rms_mm.median()), 2),
+                          "in-span": f"{inspan.faces.iloc[0]} ({len(ok_in)} ok)",
                           "in-span median surface RMS mm": round(float(ok_in.surface_rms_mm.median()), 2),
                           "ratio": round(float(ok.surface_rms_mm.median() / ok_in.surface_rms_mm.median()), 2)})
     nonface = run_non_faces(load_model("default"), 2 if args.quick else 10)
