@@ -33,6 +33,7 @@ from pointface.pose import MODEL_TO_CAMERA
 from real_frames import FACES, labelled_point
 
 VOXEL_MM = 5.0
+WHY = ("\n\nWhy the candidates: on these 2.5 mm/px crops a face's FPFH features are not distinctive (smooth skin, one nose), so RANSAC matched the mean face to the right place in 17-23 % of frames and FGR in none, at about the same cost as verifying 6 candidates x 5 yaws, which puts the mean face within 20 mm of the labelled nose on 85 % (the fit then refines it).\n")
 
 
 def features(points, normals):
@@ -123,7 +124,7 @@ def main():
                   f"frame of `../shared/data/kinect2-faces`, the packaged default model's mean face).\n\n"
                   "Error: the aligned mean face's nose tip against the labelled one (3-D), before any "
                   "fitting; seconds include the features for the global methods.\n\n"
-                  + markdown_table(summary) + "\n")
+                  + markdown_table(summary) + WHY)
 
 
 if __name__ == "__main__":
