@@ -246,17 +246,25 @@ def nose_candidates(depth: DepthMap, labels: np.ndarray,
     return found[:max_candidates]
 
 
-def nose_prominence(face: DepthMap, point_mm: np.ndarray, radius_mm: float = 15.0) -> float:
-    """The largest prominence (mm) of a nose-tip candidate of the face region within radius_mm
-    of a camera-frame point (0 if none): is there a nose where a fit put one?"""
+def nose_near(face: DepthMap, point_mm: np.ndarray,
+              radius_mm: float = 15.0) -> tuple[float, tuple[int, int]] | None:
+    """The most prominent nose-tip candidate of the face region within radius_mm of a
+    camera-frame point: (prominence mm, (u, v) in original-scan pixels), or None."""
     labels, _ = segments(face)
-    best = 0.0
+    best = None
     for prominence, u, v in nose_candidates(face, labels, 5):
         q = backproject(face.intrinsics, np.array([u]), np.array([v]),
                         np.array([face.depth_mm[v, u]]))[0]
-        if np.linalg.norm(q - point_mm) <= radius_mm:
-            best = max(best, prominence)
+        if np.linalg.norm(q - point_mm) <= radius_mm and (best is None or prominence > best[0]):
+            best = (prominence, (u + face.offset[0], v + face.offset[1]))
     return best
+
+
+def nose_prominence(face: DepthMap, point_mm: np.ndarray, radius_mm: float = 15.0) -> float:
+    """The prominence (mm) of the face region's nose nearest a camera-frame point (0 if none
+    within radius_mm): is there a nose where a fit put one?"""
+    near = nose_near(face, point_mm, radius_mm)
+    return 0.0 if near is None else near[0]
 
 
 class _Verifier:

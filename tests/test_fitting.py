@@ -125,7 +125,8 @@ def test_search_methods_improve_on_the_mean_face(procedural_model, method):
     assert result.metrics["abs_error"] <= result.initial_metrics["abs_error"]
     assert result.convergence["evaluations"] <= 4 * 40 + 4
     again = fit(face, procedural_model, options)
-    assert again.shape_coefficients == result.shape_coefficients  # the seed makes it repeatable
+    # the seed makes it repeatable, to rounding (two runs in one process differed by 1e-13)
+    np.testing.assert_allclose(again.shape_coefficients, result.shape_coefficients, rtol=1e-9, atol=1e-12)
 
 
 def test_reference_points_enter_the_error(procedural_model):

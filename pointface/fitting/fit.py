@@ -8,7 +8,7 @@ import numpy as np
 
 from ..depth import DepthMap
 from ..errors import InputError
-from ..localise import LocaliseOptions, localise, nose_prominence
+from ..localise import LocaliseOptions, localise, nose_near, nose_prominence
 from ..models import MorphableModel
 from ..pose import Pose
 from .icp import coarse_align
@@ -17,6 +17,8 @@ from .quality import STATUS_IMPLAUSIBLE, STATUS_NO_FACE, assess
 from .result import METHODS, FitOptions, FitResult
 
 MIN_NOSE_PROMINENCE_MM = 12.0
+RETRY_SCORE_MARGIN = 0.1  # later hypotheses are fitted only this close to the best one's score
+NOSE_CUE_WEIGHT = 0.1  # of the scan's nose candidate as a reference point (see fit_scan)
 
 
 def fit(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOptions(), *,
@@ -68,10 +70,21 @@ def fit_scan(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOp
     # the quick alignment, the full fit's checks cannot be fooled as easily.
     attempts = []
     for i, (hypothesis, face) in enumerate(found.faces):
+        if hypothesis.score < found.faces[0][0].score - RETRY_SCORE_MARGIN:
+            break  # far behind the best: more likely a head's top or a chair than a face
         where = {**common["localisation"], "best": hypothesis.to_dict(), "face_hypothesis": i,
                  "face_region_px": [*map(int, face.offset), face.shape[1], face.shape[0]]}
-        result = _fit_face(face, model, options, hypothesis.pose, range_mm, progress,
-                           {**common, "localisation": where}, start, located_s)
+        # The scan's nose next to the aligned mean face's as a soft reference point: without
+        # it a 20-component face slides 10-20 mm along a real face on about 1 frame in 7.
+        cue = None
+        if options.landmarks_px is None and "nose_tip" in model.landmarks:
+            near = nose_near(face, hypothesis.pose.apply(model.mean[[model.nose_tip]])[0])
+            cue = near[1] if near is not None else None
+        cued = cue is not None
+        attempt = (replace(options, landmarks_px={"nose_tip": cue},
+                           landmark_weight=NOSE_CUE_WEIGHT) if cued else options)
+        result = _fit_face(face, model, attempt, hypothesis.pose, range_mm, progress,
+                           {**common, "localisation": where}, start, located_s, nose_cue=cued)
         attempts.append((result, face))
         if result.ok:
             break
@@ -82,8 +95,11 @@ def fit_scan(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOp
     return result, face
 
 
-def _fit_face(face, model, options, pose_start, range_mm, progress, common, start, located_s):
-    """ICP from the hypothesis, then the method, then the checks: one FitResult."""
+def _fit_face(face, model, options, pose_start, range_mm, progress, common, start, located_s,
+              nose_cue=False):
+    """ICP from the hypothesis, then the method, then the checks: one FitResult. With nose_cue
+    the only reference point is the scan's nose candidate: its distance goes to the checks,
+    not to the metrics (which report the user's reference points)."""
     if range_mm is None:
         valid = face.depth_mm[face.valid]
         range_mm = float(max(valid.max() - valid.min(), 1.0))
@@ -117,6 +133,9 @@ def _fit_face(face, model, options, pose_start, range_mm, progress, common, star
     # 10 mm of the labelled nose had a candidate of >= 15.9 mm prominence within 15 mm).
     nose = pose.apply(model.instance(alpha, beta if len(beta) else None)[[model.nose_tip]])[0]
     checks["nose_prominence_mm"] = nose_prominence(face, nose)
+    if nose_cue:
+        checks["nose_cue_distance_mm"] = metrics.pop("landmark_error_mm", None)
+        initial.pop("landmark_error_mm", None)
     if checks["nose_prominence_mm"] < MIN_NOSE_PROMINENCE_MM:
         status = STATUS_IMPLAUSIBLE
         reasons = (*reasons, f"no nose in the scan where the fit put one (prominence "
