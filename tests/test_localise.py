@@ -109,4 +109,53 @@ def test_non_faces_are_never_fitted_faces(procedural_model, kind):
         result = fit(DepthMap(check_depth_map(scan), KINECT_V1), procedural_model,
                      FitOptions(components=20))
         assert not result.ok and result.reasons
+        if kind == "room":  # nothing head-shaped at all: the localiser itself says no face
+            assert result.status == "no-face"
         json.dumps(result.to_dict(), allow_nan=False)  # no NaN even when nothing was fitted
+
+
+def test_checks_refuse_a_face_placed_beside_the_face(procedural_model, synthetic_scan):
+    """The quality checks on their own (fitting/quality.py): the aligned mean face passes, the
+    same face 40 mm higher (on the forehead) does not."""
+    from pointface.fitting.icp import coarse_align
+    from pointface.fitting.problem import FitProblem
+    from pointface.fitting.quality import assess
+    from pointface.pose import Pose
+
+    scan, _ = synthetic_scan
+    found = localise(DepthMap(check_depth_map(scan), KINECT_V1), procedural_model)
+    problem = FitProblem(found.face, procedural_model, FitOptions(components=5), 100.0)
+    pose, info = coarse_align(problem, found.best.pose)
+    alpha, beta = np.zeros(5), np.zeros(0)
+    status, reasons, _ = assess(problem, pose, alpha, beta, info["icp_fitness"],
+                                problem.metrics(pose, alpha))
+    assert status == "ok", reasons
+    x, y, z = pose.translation_mm
+    higher = Pose(pose.rotation_deg, (x, y - 40.0, z), pose.scale)
+    status, reasons, _ = assess(problem, higher, alpha, beta, info["icp_fitness"],
+                                problem.metrics(higher, alpha))
+    assert status == "implausible" and reasons
+
+
+def test_nose_prominence_is_high_at_the_nose_and_low_on_the_forehead(procedural_model, synthetic_scan):
+    """The measure behind the fit's nose check: is there a nose in the scan where a fit put one?"""
+    from pointface.localise import nose_prominence
+    from pointface.pose import Pose
+
+    scan, truth = synthetic_scan
+    found = localise(DepthMap(check_depth_map(scan), KINECT_V1), procedural_model)
+    shape = procedural_model.instance(truth["shape_coefficients"])
+    nose = Pose.from_dict(truth["pose"]).apply(shape[[procedural_model.nose_tip]])[0]
+    assert nose_prominence(found.face, nose) >= 12.0
+    assert nose_prominence(found.face, nose + [0.0, -45.0, 10.0]) < 12.0
+
+
+def test_expression_is_fitted_by_default_where_the_model_has_it(packaged_model):
+    """Real faces open their mouths: with default options the packaged model's jawOpen is fitted
+    apart from the identity."""
+    from pointface.synth import synthesize
+
+    scan, _ = synthesize(packaged_model, rng=np.random.default_rng(8), expression=[0.6, 0, 0])
+    result = fit(DepthMap(check_depth_map(scan), KINECT_V1), packaged_model)
+    assert result.ok and len(result.expression_coefficients) == 3
+    assert result.expression_coefficients[0] > 0.3
