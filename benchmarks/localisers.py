@@ -21,7 +21,7 @@ import time
 import numpy as np
 import pandas as pd
 
-from common import SHARED, machine, markdown_table, write_section
+from common import machine, markdown_table, write_section
 
 from pointface.camera import load_intrinsics_json
 from pointface.depth import load_depth

@@ -119,13 +119,11 @@ class Localisation:
     faces : the distinct hypotheses that pass the face test (at most `max_faces`, nose tips
         NOSE_SPACING_MM apart), best first, each with its face region: (Hypothesis, DepthMap)
     reasons : why there is no face (empty when `faces` is not)
-    frame : the cleaned frame the regions were cut from
     """
 
     hypotheses: tuple
     faces: tuple
     reasons: tuple
-    frame: DepthMap | None
     candidates: int
     segments: int
 
@@ -405,7 +403,7 @@ def localise(depth: DepthMap, model, options: LocaliseOptions = LocaliseOptions(
     candidates = nose_candidates(cleaned, labels, options.max_candidates)
     if not candidates:
         return Localisation((), (), ("no surface of a head's size stands out like a nose",),
-                            cleaned, 0, n_segments)
+                            0, n_segments)
     verifier = _Verifier(cleaned, model, options)
     hypotheses = []
     for prominence, u, v in candidates:
@@ -429,7 +427,7 @@ def localise(depth: DepthMap, model, options: LocaliseOptions = LocaliseOptions(
     if not faces:
         reasons = (("no candidate had enough depth around it for a face",) if not hypotheses
                    else _doubts(hypotheses[0], options) or ("too few pixels around the nose tip for a face",))
-    return Localisation(tuple(hypotheses), tuple(faces), reasons, cleaned, len(candidates), n_segments)
+    return Localisation(tuple(hypotheses), tuple(faces), reasons, len(candidates), n_segments)
 
 
 def _doubts(h: Hypothesis, options: LocaliseOptions) -> tuple:

@@ -3,8 +3,7 @@ import pytest
 import scipy.io
 
 from pointface.camera import KINECT_V1, backproject
-from pointface.depth import (DepthMap, Preprocessing, check_depth_map, crop_roi, depth_band,
-                             load_depth, preprocess)
+from pointface.depth import DepthMap, check_depth_map, crop_roi, depth_band, load_depth
 from pointface.errors import InputError
 
 from conftest import write_png

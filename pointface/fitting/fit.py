@@ -8,7 +8,7 @@ import numpy as np
 
 from ..depth import DepthMap
 from ..errors import InputError
-from ..localise import LocaliseOptions, localise, nose_near, nose_prominence
+from ..localise import LocaliseOptions, localise, nose_near
 from ..models import MorphableModel
 from ..pose import Pose
 from .icp import coarse_align
@@ -16,7 +16,6 @@ from .problem import FitProblem
 from .quality import STATUS_IMPLAUSIBLE, STATUS_NO_FACE, assess
 from .result import METHODS, FitOptions, FitResult
 
-MIN_NOSE_PROMINENCE_MM = 12.0
 RETRY_SCORE_MARGIN = 0.1  # later hypotheses are fitted only this close to the best one's score
 NOSE_CUE_WEIGHT = 0.1  # of the scan's nose candidate as a reference point (see fit_scan)
 
@@ -128,19 +127,9 @@ def _fit_face(face, model, options, pose_start, range_mm, progress, common, star
                          reasons=("the fit produced NaN or infinite values",), **common)
     metrics = problem.metrics(pose, alpha, beta)
     status, reasons, checks = assess(problem, pose, alpha, beta, icp_info["icp_fitness"], metrics)
-    # A face fitted to a forehead under hair, or to a chin, can pass every residual check in
-    # its own region; its nose then lies where the scan has none (real frames: every fit within
-    # 10 mm of the labelled nose had a candidate of >= 15.9 mm prominence within 15 mm).
-    nose = pose.apply(model.instance(alpha, beta if len(beta) else None)[[model.nose_tip]])[0]
-    checks["nose_prominence_mm"] = nose_prominence(face, nose)
     if nose_cue:
         checks["nose_cue_distance_mm"] = metrics.pop("landmark_error_mm", None)
         initial.pop("landmark_error_mm", None)
-    if checks["nose_prominence_mm"] < MIN_NOSE_PROMINENCE_MM:
-        status = STATUS_IMPLAUSIBLE
-        reasons = (*reasons, f"no nose in the scan where the fit put one (prominence "
-                             f"{checks['nose_prominence_mm']:.0f} mm within 15 mm, a nose >= "
-                             f"{MIN_NOSE_PROMINENCE_MM:g} mm)")
     return FitResult(
         shape_coefficients=tuple(float(a) for a in alpha),
         expression_coefficients=tuple(float(b) for b in beta),

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..localise import nose_prominence
 from ..pose import Pose
 
 STATUS_OK = "ok"
@@ -48,6 +49,7 @@ class QualityLimits:
     scale_range: tuple = (0.85, 1.15)
     max_tilt_deg: float = 50.0      # pitch and roll
     max_yaw_deg: float = 80.0
+    min_nose_prominence_mm: float = 12.0
     max_abs_coefficient: float = 10.0  # real faces beyond a 20-identity ICT subset reach 6-9 (kinect2-faces)
 
 
@@ -157,6 +159,17 @@ def assess(problem, pose: Pose, alpha, beta, icp_fitness: float, metrics: dict,
         reasons.append(f"implausible head rotation ({rx:+.0f}, {ry:+.0f}, {rz:+.0f}) deg")
     if not limits.scale_range[0] <= pose.scale <= limits.scale_range[1]:
         reasons.append(f"implausible scale {pose.scale:.2f}")
+    # A face fitted to a forehead under hair, or to a chin, can pass every residual check in its
+    # own region; its nose then lies where the scan has none (real frames: every fit within 10 mm
+    # of the labelled nose had a candidate of >= 15.9 mm prominence within 15 mm).
+    model = problem.model
+    nose = pose.apply(model.instance(alpha, beta if len(beta) else None,
+                                     vertices=[model.nose_tip]))[0]
+    checks["nose_prominence_mm"] = nose_prominence(problem.scan, nose)
+    if checks["nose_prominence_mm"] < limits.min_nose_prominence_mm:
+        reasons.append(f"no nose in the scan where the fit put one (prominence "
+                       f"{checks['nose_prominence_mm']:.0f} mm within 15 mm, a nose >= "
+                       f"{limits.min_nose_prominence_mm:g} mm)")
     if checks["max_abs_coefficient"] > limits.max_abs_coefficient:
         reasons.append(f"a shape coefficient reached {checks['max_abs_coefficient']:.1f} sigma")
     return (STATUS_OK if not reasons else STATUS_IMPLAUSIBLE), tuple(reasons), checks
