@@ -1,93 +1,149 @@
-"""The thesis's recognition protocol on synthetic people, and identification latency for a
-gallery of 1000 people; tables go to BENCHMARKS.md.
+"""Recognition benchmarks: real people (kinect2-faces), synthetic people made by another model
+than the fitted one and by the fitted one, one person enrolled, and identification latency for
+a gallery of 1000 people; tables go to BENCHMARKS.md, the DET plot to benchmarks/recognition.png.
 
-Usage: python benchmarks/recognition.py
+Usage: python benchmarks/recognition.py [--refit] [--skip-latency]
+
+Protocol (`pointface evaluate`): every frame fitted with the defaults; each person in turn is the
+stranger; the first 5 well-fitted frames of everyone else are enrolled, all their other frames are
+probes; the gate is calibrated to 5 % false rejection on the enrolled frames alone.
 """
 from __future__ import annotations
 
+import argparse
+import itertools
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 
-from common import SHARED, machine, write_section
+from common import ROOT, SHARED, machine, markdown_table, write_section
 
-from pointface.evaluation import fit_people, thesis_protocol
+from pointface.dataset import fit_dataset, person_frames, read_fit_table, write_fit_table
+from pointface.evaluation import fit_people, open_set_protocol
 from pointface.fitting import FitOptions, FitResult
 from pointface.models import load_model
 from pointface.pose import Pose
-from pointface.recognition import Gallery, identify
+from pointface.recognition import CLASSIFIERS, Gallery
+
+FACES = SHARED / "data" / "kinect2-faces"
+OUT = ROOT / "benchmarks" / "out"
+PERCENT = ("rank1", "false_rejection", "strangers_rejected", "open_set_accuracy",
+           "dir_at_fpir_0.01", "dir_at_fpir_0.05", "dir_at_fpir_0.1")
 
 
-def protocol(model, hair_mm):
-    fits = fit_people(model, 9, 12, FitOptions(components=20), seed=1, hair_mm=hair_mm)
-    summary, _ = thesis_protocol(fits)
-    return fits, summary
+def shown(summary):
+    table = summary.drop(columns=["folds", "no_face_frames"]).copy()
+    for col in PERCENT:
+        table[col] = (100 * table[col]).map(lambda v: f"{v:.1f} %")
+    return table
 
 
-def latency(people=1000, scans=7, k=20, classifiers=("min-distance", "weighted")):
-    """Median seconds to identify one probe's coefficients against the stored gallery: open the
-    database, load the cached classifier, score, threshold. Training happens at enrolment."""
+def real_people(refit: bool):
+    path = OUT / "kinect2_fits_default.csv"
+    if path.exists() and not refit:
+        return read_fit_table(path)
+    start = time.perf_counter()
+    fits = fit_dataset(person_frames(FACES), "default", FitOptions(components=20), workers=2)
+    print(f"fitted {len(fits)} frames in {time.perf_counter() - start:.0f} s", flush=True)
+    write_fit_table(fits, path)
+    return fits
+
+
+def one_person_enrolled(fits):
+    """Every ordered pair (enrolled, stranger) of people: a gallery of one."""
+    rows = []
+    for a, b in itertools.permutations(sorted(fits.person.unique()), 2):
+        pair = fits[fits.person.isin([a, b])]
+        summary, scores = open_set_protocol(pair, classifiers=["whitened"])
+        part = scores[scores.stranger == b]
+        known, strangers = part[part.enrolled], part[~part.enrolled]
+        rows.append({"false_rejection": 1 - known.accepted.mean(),
+                     "strangers_rejected": 1 - strangers.accepted.mean()})
+    frame = pd.DataFrame(rows)
+    return frame.mean()
+
+
+def latency(people=1000, scans=7, k=20):
+    """Per classifier: train + calibrate once (s), and identify one probe (ms, median of 20):
+    open the gallery read-only, load its cached identifier, score, gate."""
     rng = np.random.default_rng(0)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "g.sqlite"
         g = Gallery(path)
         settings = {"model_path": "default", "model_fingerprint": "bench", "method": "gauss-newton",
-                    "components": k}
+                    "components": k, "band": "auto"}
         centres = rng.standard_normal((people, k))
+        checks = {"inlier_share": 0.9, "robust_residual_mm": 1.0}
         for p in range(people):
-            fits = [(f"{p}-{s}.png", f"{p}-{s}", FitResult(tuple(centres[p] + 0.1 * rng.standard_normal(k)), (),
-                     Pose(), {"relative_error_percent": 1.0}, {}, "gauss-newton", "m", "default",
-                     "bench", {"fit_s": 0.0})) for s in range(scans)]
-            g.enrol(f"person{p}", fits, settings)
-        probe = centres[123] + 0.1 * rng.standard_normal(k)
-        for name in classifiers:
+            fits = [(f"{p}-{s}.png", f"{p}-{s}",
+                     FitResult(tuple(centres[p] + 0.3 * rng.standard_normal(k)), (), Pose(),
+                               {"rmse_mm": 1.0}, {}, "gauss-newton", "m", "default", "bench",
+                               {"fit_s": 0.0}, checks=checks)) for s in range(scans)]
+            g.enrol(f"person{p:04d}", fits, settings)
+        probe = centres[123] + 0.3 * rng.standard_normal(k)
+        for name in CLASSIFIERS:
             start = time.perf_counter()
-            g.trained(name, 0.05)
+            g.identifier(name, 0.05)
             train_s = time.perf_counter() - start
             times = []
             for _ in range(20):
                 start = time.perf_counter()
-                gallery = Gallery(path, create=False)
-                clf, threshold = gallery.trained(name, 0.05)
-                match = identify(clf, probe[None], threshold)[0]
-                gallery.close()
+                with Gallery(path, create=False, readonly=True) as gallery:
+                    match = gallery.identifier(name, 0.05).identify(probe)[0]
                 times.append(time.perf_counter() - start)
-            rows.append((name, float(np.median(times)), train_s, match.person))
-    return rows
+            rows.append({"classifier": name, "identify one probe (ms)": round(1000 * float(np.median(times)), 1),
+                         "train + calibrate once (s)": round(train_s, 1),
+                         "probe of person0123 answered": match.person})
+            print(rows[-1], flush=True)
+    return pd.DataFrame(rows)
 
 
 def main():
-    lines = ["## Recognition (thesis protocol, 9 synthetic people x 12 scans)", "",
-             f"Machine: {machine()}. Script: `benchmarks/recognition.py`. Fitting: gauss-newton, "
-             "20 components. First 7 scans of people 1-8 enrolled, their other 5 identified "
-             "(40 probes), person 9 never enrolled (12 probes). Threshold: leave-one-out on the "
-             "enrolled scans, 5 % target false rejection.", ""]
-    cases = [("default", load_model("procedural"), 0.0)]
-    ict = SHARED / "models" / "ict-facekit" / "FaceXModel"
-    if ict.exists():
-        cases.append(("ICT, hair 10 mm on every 2nd scan", load_model(ict), 10.0))
-    for label, model, hair in cases:
-        fits, summary = protocol(model, hair)
-        lines += [f"### {label}: median shape RMSE {fits.shape_rmse_mm.median():.2f} mm, "
-                  f"median delta_r {fits.delta_r_percent.median():.2f} %", "",
-                  "| classifier | train acc | test acc | known probes rejected | unknown rejected | DIR @ FPIR 0 | DIR @ FPIR 0.1 |",
-                  "|---|---|---|---|---|---|---|"]
-        for _, r in summary.iterrows():
-            lines.append(f"| {r.classifier} | {100 * r.train_accuracy:.1f} % | {100 * r.test_accuracy:.1f} % | "
-                         f"{100 * r.known_rejected:.1f} % | {r.unknown_rejected} of {r.unknown_probes} | "
-                         f"{100 * r['dir_at_fpir_0']:.1f} % | {100 * r['dir_at_fpir_0.1']:.1f} % |")
-        lines.append("")
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--refit", action="store_true", help="fit the real frames again")
+    parser.add_argument("--skip-latency", action="store_true")
+    args = parser.parse_args()
+    OUT.mkdir(exist_ok=True)
+    lines = ["## Recognition", "", f"Machine: {machine()}. Script: `benchmarks/recognition.py`. "
+             "Protocol of `pointface evaluate`: each person in turn is the stranger, the first 5 "
+             "well-fitted frames of every other person are enrolled and all their other frames "
+             "identified; the gate (distance to the claimed person in the whitened within-person "
+             "space) is calibrated on the enrolled frames alone to 5 % false rejection. "
+             "Percentages over all folds.", ""]
+    if FACES.exists():
+        fits = real_people(args.refit)
+        summary, scores = open_set_protocol(fits)
+        from pointface.plots import recognition_figure
+
+        recognition_figure(scores, "whitened", ROOT / "benchmarks" / "recognition.png")
+        ok = fits.status == "ok"
+        single = one_person_enrolled(fits)
+        lines += [f"### Real people: `kinect2-faces`, 6 people x 54 Kinect v2 frames ({int(ok.sum())} "
+                  f"fitted, {int((~ok).sum())} refused and never enrolled or identified)", "",
+                  markdown_table(shown(summary)), "",
+                  f"One person enrolled (each of the 30 ordered pairs of people, whitened): "
+                  f"{100 * single.strangers_rejected:.1f} % of the stranger's frames rejected, "
+                  f"{100 * single.false_rejection:.1f} % of the person's own frames rejected.", "",
+                  "DET curves: `benchmarks/recognition.png`.", ""]
         print("\n".join(lines), flush=True)
-    lines += ["### Identification latency, 1000 enrolled people x 7 scans, 20 coefficients", "",
-              "Per probe, fit excluded: open the SQLite gallery, load the classifier cached in it, "
-              "score and threshold (median of 20). Training and calibration happen once, at "
-              "enrolment.", "", "| classifier | identify one probe (ms) | train + calibrate once (s) |",
-              "|---|---|---|"]
-    for name, seconds, train_s, person in latency():
-        lines.append(f"| {name} | {1000 * seconds:.1f} | {train_s:.1f} |")
+    default, procedural = load_model("default"), load_model("procedural")
+    for label, scan_model in (("people made by the procedural model (outside the fitted span), "
+                               "fitted with the default ICT model", procedural),
+                              ("people made by the default model itself (best case)", default)):
+        fits = fit_people(default, 9, 12, FitOptions(components=20), seed=1, scan_model=scan_model)
+        summary, _ = open_set_protocol(fits)
+        lines += [f"### Synthetic: 9 {label}, 12 Kinect v1 scans each", "",
+                  markdown_table(shown(summary)), ""]
+        print("\n".join(lines[-4:]), flush=True)
+    if not args.skip_latency:
+        lines += ["### Identification latency: 1000 enrolled people x 7 fits, 20 coefficients", "",
+                  "Fit excluded. Training and calibration happen once, after each enrolment; the "
+                  "trained identifier is cached in the gallery as arrays (no pickle).", "",
+                  markdown_table(latency()), ""]
     write_section("recognition", "\n".join(lines))
     print("\n".join(lines))
 

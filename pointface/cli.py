@@ -12,7 +12,7 @@ from pathlib import Path
 import click
 
 from . import __version__
-from .errors import EXIT_BAD_INPUT, EXIT_FIT_FAILED, FitFailed, GalleryError, PointfaceError
+from .errors import EXIT_BAD_INPUT, EXIT_FIT_FAILED, FitFailed, PointfaceError
 
 CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 
@@ -100,11 +100,11 @@ def _preprocessing(near, far, band, roi, median):
 
 
 def _fit_settings(method, components, seed, **extra):
-    from .fitting import DEFAULT_METHOD, FitOptions
+    from .fitting import DEFAULT_METHOD, FitOptions, default_components
 
     method = method or DEFAULT_METHOD
     if components is None:
-        components = 20 if method == "gauss-newton" else 10
+        components = default_components(method)
     return FitOptions(method=method, components=components, seed=seed, **extra)
 
 
@@ -414,19 +414,37 @@ def _db_option(f):
                              "user's data directory).")(f)
 
 
-def _open_gallery(db_path, create=True):
+def _open_gallery(db_path, create=False, readonly=True):
+    """readonly None: write only to cache a trained identifier, and only where allowed."""
+    import os
+
     from .recognition import Gallery, default_path
 
-    return Gallery(db_path or default_path(), create=create)
+    path = Path(db_path or default_path())
+    if readonly is None:
+        readonly = not (os.access(path, os.W_OK) and os.access(path.parent, os.W_OK))
+    return Gallery(path, create=create, readonly=readonly)
 
 
-def _gallery_fit_settings(gallery, model_path, method, components, seed):
-    """Explicit options win; otherwise the gallery's own model, method and components."""
-    stored = gallery.settings()
-    model_path = model_path or stored.get("model_path")
-    method = method or stored.get("method")
-    components = components if components is not None else stored.get("components")
-    return model_path, _fit_settings(method, components, seed)
+def _acquisition(model_path, intrinsics, method, components, near, far, band, roi, median, seed):
+    """The fitting options of enrol/identify; None leaves the gallery's own setting in force."""
+    from .depth import THESIS_BAND_MM
+    from .recognition.workflow import Acquisition
+
+    if band == "fixed":
+        near = THESIS_BAND_MM[0] if near is None else near
+        far = THESIS_BAND_MM[1] if far is None else far
+    return Acquisition(model_path=model_path, method=method, components=components, near_mm=near,
+                       far_mm=far, roi=_parse_roi(roi), median_px=median, intrinsics=intrinsics,
+                       seed=seed)
+
+
+def _bar(total, desc, quiet):
+    if quiet or not sys.stderr.isatty() or not total:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="scan", file=sys.stderr)
 
 
 @cli.command(context_settings=CONTEXT)
@@ -444,68 +462,44 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
 
     Enrolment is all or nothing for the scans that fit: a scan that cannot be read is skipped,
     a scan without a plausible face is refused (both named on stderr), the others are stored
-    in one transaction. Nothing stored: exit 2 (unreadable) or 3 (no face). Enrolling the same file twice for a
-    person changes nothing and says so. The first enrolment fixes the gallery's model, method
-    and components; later calls use them unless told otherwise (another model is refused).
+    in one transaction. Nothing stored: exit 2 (unreadable) or 3 (no face). Enrolling the same
+    file twice for a person changes nothing and says so. The first enrolment fixes the
+    gallery's model, method, components, band and intrinsics option; later calls use them, and
+    other values are refused (fits made otherwise would not compare).
 
     \b
     Examples:
       pointface enrol alice scans/alice/*.png
       pointface enrol bob bob1.png bob2.png --db team.sqlite --workers 2
     """
-    from .models import load_model
-    from .pipeline import fit_many
-    from .recognition import DEFAULT_CLASSIFIER, DEFAULT_FRR, file_sha256
+    from .recognition import DEFAULT_CLASSIFIER, DEFAULT_FRR
+    from .recognition.gallery import printable
+    from .recognition.workflow import enrol_files
 
-    gallery = _open_gallery(db_path)
-    model_path, settings = _gallery_fit_settings(gallery, model_path, method, components, seed)
-    model = load_model(model_path)
-    gallery.check_model(model.fingerprint)
-    todo, shas, missing = [], {}, 0
-    for path in scans:
-        if not path.exists():
-            click.echo(f"pointface: skipped {path}: file not found", err=True)
-            missing += 1
-            continue
-        sha = file_sha256(path)
-        if gallery.has_scan(person, sha) or sha in shas.values():
-            click.echo(f"{path}: already enrolled for {person}, nothing to do")
-            continue
-        shas[str(path)] = sha
-        todo.append(path)
-    bar = None
-    if not quiet and sys.stderr.isatty() and todo:
-        from tqdm import tqdm
-        bar = tqdm(total=len(todo), desc=f"enrol {person}", unit="scan", file=sys.stderr)
+    gallery = _open_gallery(db_path, create=True, readonly=False)
+    bar = _bar(len(scans), f"enrol {printable(person)}", quiet)
     try:
-        results = fit_many(todo, model_path or "default", settings, intrinsics_spec=intrinsics,
-                           preprocessing=_preprocessing(near, far, band, roi, median), workers=workers,
-                           on_done=(lambda r: bar.update(1)) if bar else None)
+        report = enrol_files(gallery, person, scans,
+                             _acquisition(model_path, intrinsics, method, components, near, far, band,
+                                          roi, median, seed),
+                             workers=workers, on_done=(lambda _: bar.update(1)) if bar else None)
     finally:
         if bar:
             bar.close()
-    from .fitting.result import describe_failure
-
-    good, refused = [], 0
-    for path, result, error in results:
-        if error:
-            click.echo(f"pointface: skipped {path}: {error}", err=True)
-        elif not result.ok:
-            click.echo(f"pointface: refused {path}: {describe_failure(result)}", err=True)
-            refused += 1
-        else:
-            good.append((path, shas[path], result))
-    if not good:
-        if todo or missing == len(scans):  # something was asked and nothing could be stored
-            click.echo(f"pointface: error: no scan of {person} could be fitted; gallery unchanged", err=True)
-            sys.exit(EXIT_FIT_FAILED if refused else EXIT_BAD_INPUT)
+    for path, reason in report.skipped:
+        click.echo(f"pointface: skipped {path}: {reason}", err=True)
+    for path, reason in report.refused:
+        click.echo(f"pointface: refused {path}: {reason}", err=True)
+    for path in report.duplicates:
+        click.echo(f"{path}: already enrolled for {printable(person)}, nothing to do")
+    if not report.added:
+        if report.skipped or report.refused:  # something was asked and nothing could be stored
+            click.echo(f"pointface: error: no scan of {printable(person)} could be fitted; gallery "
+                       "unchanged", err=True)
+            sys.exit(EXIT_FIT_FAILED if report.refused else EXIT_BAD_INPUT)
         return
-    record = {"model_path": str(model_path or "default"), "model_fingerprint": model.fingerprint,
-              "method": settings.method, "components": settings.components}
-    added, duplicates = gallery.enrol(person, good, record)
-    gallery.trained(DEFAULT_CLASSIFIER, DEFAULT_FRR)  # train and calibrate now, not per probe
-    click.echo(f"enrolled {added} scan(s) of {person} in {gallery.path}"
-               + (f" ({len(duplicates)} already there)" if duplicates else ""))
+    gallery.identifier(DEFAULT_CLASSIFIER, DEFAULT_FRR)  # train and calibrate now, not per probe
+    click.echo(f"enrolled {report.added} scan(s) of {printable(person)} in {gallery.path}")
 
 
 @cli.command(context_settings=CONTEXT)
@@ -513,82 +507,85 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
 @_db_option
 @_model_option
 @_fit_options
-@click.option("--classifier", type=click.Choice(["min-distance", "weighted", "svm-linear",
-                                                 "svm-quadratic", "svm"]), default=None,
-              help="svm-linear (default: best in `pointface evaluate`, see BENCHMARKS.md), "
-                   "min-distance, weighted (thesis eq. 7.1), svm (one-vs-all, polynomial "
-                   "kernel), svm-quadratic.")
+@click.option("--classifier", type=click.Choice(["whitened", "min-distance", "weighted",
+                                                 "svm-linear", "svm-quadratic", "svm"]),
+              default=None,
+              help="Who is most similar: whitened (default: nearest mean in the space whitened by "
+                   "the within-person scatter; best in `pointface evaluate`, see BENCHMARKS.md), "
+                   "min-distance, weighted (thesis eq. 7.1), svm-linear, svm-quadratic, svm "
+                   "(one-vs-all, polynomial kernel). Whether to accept is decided alike for all.")
 @click.option("--threshold", type=float, default=None,
-              help="Reject a best match scoring below this (default: calibrated on the gallery "
-                   "by leave-one-out to a 5 % false-rejection rate).")
+              help="Reject a best match farther than this from the person's mean, in within-"
+                   "person standard deviations (default: calibrated on the gallery to a 5 % "
+                   "false-rejection rate).")
+@click.option("--fuse", is_flag=True,
+              help="The probes are frames of one person: answer once, from their quality-"
+                   "weighted mean identity.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path),
-              help="Write a list with one object per probe ('-' for stdout).")
+              help="Write a list with one object per answer ('-' for stdout).")
 @click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,
               help="Fit probes in this many parallel processes.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 def identify(probes, db_path, model_path, intrinsics, method, components, near, far, band, roi,
-             median, seed, classifier, threshold, json_path, workers):
+             median, seed, classifier, threshold, fuse, json_path, workers, quiet):
     """Identify each probe scan as an enrolled person, or as unknown.
 
-    Each probe is fitted with the gallery's model, method and components; its identity
-    coefficients (never the pose) are classified. One line per probe: the person (or unknown),
-    the score and the runner-up. A probe without a plausible face answers "no face", never a
-    person; one that cannot be read is reported and skipped.
+    Each probe is fitted with the gallery's settings; its identity coefficients (never the pose
+    or the expression) are classified, and the best match is accepted only when the probe lies
+    within the calibrated distance of that person's enrolled fits (open set: a stranger is
+    answered "unknown"). One line per probe: the person (or unknown), the distance and its
+    limit, the runner-up. A probe without a plausible face answers "no face", never a person;
+    one that cannot be read is reported. The gallery is only read (a trained identifier is
+    cached in it when the file is writable; a read-only gallery works as well).
+
+    \b
+    Exit status: 0 some probe answered; 2 bad input; 3 no probe had a plausible face.
 
     \b
     Examples:
       pointface identify probe.png
       pointface identify probes/*.png --classifier svm --json out.json
+      pointface identify --fuse probe_frames/*.png
     """
-    from .models import load_model
-    from .pipeline import fit_many
-    from .recognition import DEFAULT_CLASSIFIER, DEFAULT_FRR, identify as identify_coefficients
+    from .recognition.gallery import printable
+    from .recognition.workflow import identify_files
 
-    gallery = _open_gallery(db_path, create=False)
-    if not gallery.people():
-        raise GalleryError(f"{gallery.path}: the gallery is empty; enrol people first")
-    model_path, settings = _gallery_fit_settings(gallery, model_path, method, components, seed)
-    model = load_model(model_path)
-    gallery.check_model(model.fingerprint)
-    name = classifier or DEFAULT_CLASSIFIER
-    clf, calibrated = gallery.trained(name, DEFAULT_FRR)
-    limit = calibrated if threshold is None else threshold
-    k = clf.n_features_in_  # the gallery's coefficient count
-    results = fit_many(probes, model_path or "default", settings, intrinsics_spec=intrinsics,
-                       preprocessing=_preprocessing(near, far, band, roi, median), workers=workers)
-    from .fitting.result import describe_failure
-
-    out, failed = [], 0
-    for path, result, error in results:
-        if error:
-            click.echo(f"pointface: skipped {path}: {error}", err=True)
-            failed += 1
+    _check_writable(json_path if str(json_path) != "-" else None)
+    gallery = _open_gallery(db_path, readonly=None)
+    bar = _bar(len(probes), "identify", quiet)
+    try:
+        answers = identify_files(gallery, probes,
+                                 _acquisition(model_path, intrinsics, method, components, near, far,
+                                              band, roi, median, seed),
+                                 classifier=classifier, threshold=threshold, fuse=fuse,
+                                 workers=workers, on_done=(lambda _: bar.update(1)) if bar else None)
+    finally:
+        if bar:
+            bar.close()
+    to_stdout = json_path is not None and str(json_path) == "-"
+    for answer in answers:
+        if answer.status == "error":
+            click.echo(f"pointface: skipped {answer.scan}: {answer.reasons[0]}", err=True)
+        elif to_stdout:
             continue
-        if not result.ok:  # never a person for a scan without a plausible face
-            out.append({"scan": path, "person": None, "status": result.status,
-                        "reasons": list(result.reasons), "fit": result.to_dict()})
-            if json_path is None or str(json_path) != "-":
-                click.echo(f"{path}: no face ({describe_failure(result)})")
-            continue
-        coefficients = list(result.shape_coefficients)[:k]
-        match = identify_coefficients(clf, [coefficients], limit)[0]
-        out.append({"scan": path, "person": match.person, "status": result.status, "score": match.score,
-                    "best_match": match.best, "runner_up": match.runner_up,
-                    "runner_up_score": match.runner_up_score, "threshold": limit,
-                    "classifier": name, "fit": result.to_dict()})
-        who = match.person or "unknown"
-        runner = f", runner-up {match.runner_up} ({match.runner_up_score:.3f})" if match.runner_up else ""
-        if json_path is None or str(json_path) != "-":
-            click.echo(f"{path}: {who} (score {match.score:.3f}"
-                       + (f", best match {match.best}" if match.person is None else "") + f"{runner})")
+        elif answer.match is None:
+            click.echo(f"{answer.scan}: no face ({answer.reasons[0]})")
+        else:
+            m = answer.match
+            who = printable(m.person) if m.person else f"unknown (best match {printable(m.best)})"
+            runner = f", runner-up {printable(m.runner_up)}" if m.runner_up else ""
+            click.echo(f"{answer.scan}: {who} (distance {m.distance:.2f}, limit {m.threshold:.2f}"
+                       f"{runner})")
+    readable = [a.to_dict() for a in answers if a.status != "error"]
     if json_path:
-        if str(json_path) == "-":
+        if to_stdout:
             from .fitting.result import finite
 
-            click.echo(json.dumps(finite(out), indent=2, allow_nan=False))
+            click.echo(json.dumps(finite(readable), indent=2, allow_nan=False))
         else:
-            _write_json(json_path, out)
-    if not any(o["status"] == "ok" for o in out):  # nobody could be identified
-        sys.exit(EXIT_FIT_FAILED if out else EXIT_BAD_INPUT)
+            _write_json(json_path, readable)
+    if not any(a.match is not None for a in answers):  # nobody could be identified
+        sys.exit(EXIT_FIT_FAILED if readable else EXIT_BAD_INPUT)
 
 
 @cli.group(context_settings=CONTEXT)
@@ -609,7 +606,9 @@ def gallery():
 @click.option("--json", "as_json", is_flag=True, help="Print as JSON.")
 def gallery_list(db_path, as_json):
     """The enrolled people and how many scans each has."""
-    g = _open_gallery(db_path, create=False)
+    from .recognition.gallery import printable
+
+    g = _open_gallery(db_path)
     people = g.people()
     if as_json:
         click.echo(json.dumps({"gallery": str(g.path), "settings": g.settings(),
@@ -617,10 +616,10 @@ def gallery_list(db_path, as_json):
         return
     s = g.settings()
     if s:
-        click.echo(f"{g.path}: model {s['model_path']} ({s['model_fingerprint']}), {s['method']}, "
-                   f"{s['components']} components")
+        click.echo(f"{g.path}: model {s['model_path']} ({s['model_fingerprint']}), {s.get('method')}, "
+                   f"{s.get('components')} components, band {s.get('band', 'auto')}")
     for person, n in people:
-        click.echo(f"{person}\t{n} scan(s)")
+        click.echo(f"{printable(person)}\t{n} scan(s)")
     if not people:
         click.echo("(no one enrolled)")
 
@@ -630,15 +629,18 @@ def gallery_list(db_path, as_json):
 @_db_option
 @click.option("--json", "as_json", is_flag=True, help="Print as JSON.")
 def gallery_show(person, db_path, as_json):
-    """The scans of one person: file, fit error and first coefficients."""
-    rows = _open_gallery(db_path, create=False).scans(person)
+    """The scans of one person: file, fit quality and first coefficients."""
+    from .recognition.gallery import printable
+
+    rows = _open_gallery(db_path).scans(person)
     if as_json:
         click.echo(json.dumps(rows, indent=2))
         return
     for r in rows:
         coeffs = " ".join(f"{a:+.2f}" for a in r["coefficients"][:6])
-        click.echo(f"{r['path']}  delta_r {r['metrics']['relative_error_percent']:.2f} %  "
-                   f"{r['method']}  {coeffs} ...")
+        error = r["metrics"].get("rmse_mm")
+        click.echo(f"{printable(r['path'])}  quality {r['quality']:.2f}  RMSE "
+                   f"{error if error is None else f'{error:.2f}'} mm  {r['method']}  {coeffs} ...")
 
 
 @gallery.command("remove", context_settings=CONTEXT)
@@ -646,101 +648,129 @@ def gallery_show(person, db_path, as_json):
 @_db_option
 def gallery_remove(person, db_path):
     """Remove a person and all of their scans."""
-    g = _open_gallery(db_path, create=False)
+    from .recognition.gallery import printable
+
+    g = _open_gallery(db_path, readonly=False)
     n = g.remove(person)
-    click.echo(f"removed {person} ({n} scan(s)) from {g.path}")
+    click.echo(f"removed {printable(person)} ({n} scan(s)) from {g.path}")
 
 
 @gallery.command("export", context_settings=CONTEXT)
 @click.argument("output", type=click.Path(dir_okay=False, path_type=Path))
 @_db_option
 def gallery_export(output, db_path):
-    """Write every enrolled scan as a CSV row: person, file, coefficients a1..aN, pose, errors."""
+    """Write every enrolled scan as a CSV row: person, file, quality, pose, coefficients a1..aN."""
     import pandas as pd
 
-    rows = _open_gallery(db_path, create=False).scans()
-    table = pd.DataFrame([{"person": r["person"], "path": r["path"], "sha256": r["sha256"],
-                           "method": r["method"],
-                           "relative_error_percent": r["metrics"]["relative_error_percent"],
+    from .dataset import write_fit_table
+
+    _check_writable(output)
+    rows = _open_gallery(db_path).scans()
+    table = pd.DataFrame([{"person": r["person"], "scan": r["path"], "sha256": r["sha256"],
+                           "status": "ok", "quality": r["quality"], "method": r["method"],
+                           "rmse_mm": r["metrics"].get("rmse_mm"),
                            **{f"rotation_{a}_deg": v for a, v in zip("xyz", r["pose"]["rotation_deg"])},
-                           **{f"a{i + 1}": c for i, c in enumerate(r["coefficients"])}} for r in rows])
-    tmp = output.with_name(output.name + ".part")
-    table.to_csv(tmp, index=False)
-    tmp.replace(output)
+                           **{f"a{i + 1}": c for i, c in enumerate(r["coefficients"])},
+                           **{f"e{i + 1}": c for i, c in enumerate(r["expression"])}} for r in rows])
+    write_fit_table(table, output)
     click.echo(f"wrote {len(table)} scan(s) to {output}")
 
 
 @cli.command(context_settings=CONTEXT)
+@click.argument("folder", required=False, type=click.Path(file_okay=False, path_type=Path))
 @_model_option
 @click.option("--people", type=click.IntRange(2, 1000), default=9, show_default=True,
-              help="Synthetic people; the last one is never enrolled.")
+              help="Without FOLDER: this many synthetic people.")
 @click.option("--scans", type=click.IntRange(0, 100), default=12, show_default=True,
-              help="Scans per person (0: 10-15 at random, as in the thesis).")
-@click.option("--enrolled", type=click.IntRange(1, 99), default=7, show_default=True,
-              help="Scans per known person that are enrolled; the rest are probes.")
+              help="Without FOLDER: scans per synthetic person (0: 10-15 at random, as in the thesis).")
 @click.option("--hair-mm", type=click.FloatRange(0, 60), default=0.0, show_default=True,
-              help="Hair on every second scan.")
+              help="Without FOLDER: hair on every second synthetic scan.")
+@click.option("--enrolled", type=click.IntRange(1, 99), default=5, show_default=True,
+              help="Frames enrolled per person (the first well-fitted ones); the rest are probes.")
 @click.option("--method", type=click.Choice(["gauss-newton", "crs2", "isres", "mlsl", "anneal"]),
               default="gauss-newton", show_default=True, help="Fitting method.")
 @click.option("--components", type=click.IntRange(1, 1000), default=None,
               help="Shape components (default 20 for gauss-newton, else 10).")
+@click.option("--intrinsics", metavar="SPEC", default=None,
+              help="Camera of FOLDER's scans that have no sidecar (default kinect-v1).")
 @click.option("--seed", type=int, default=0, show_default=True, help="People, poses and noise.")
+@click.option("--fits", "fits_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="A fit table (CSV): read it instead of fitting when it exists, else write it.")
 @click.option("--csv", "csv_prefix", type=click.Path(path_type=Path), default=None,
               help="Write PREFIX_summary.csv and PREFIX_scores.csv.")
 @click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Write the confusion matrix and open-set ROC as a PNG.")
+              help="Write the DET curves and a confusion matrix as a PNG.")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,
+              help="Fit FOLDER's scans in this many parallel processes.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
-def evaluate(model_path, people, scans, enrolled, hair_mm, method, components, seed, csv_prefix,
-             plot, quiet):
-    """Run the thesis's recognition protocol on synthetic people.
+def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, components, intrinsics,
+             seed, fits_path, csv_prefix, plot, as_json, workers, quiet):
+    """Run the thesis's recognition protocol on real or synthetic people.
 
-    PEOPLE random identities, SCANS Kinect v1 scans each in random poses (made as
-    `pointface synth` makes them), all fitted; the first ENROLLED scans of every person but the
-    last are enrolled, the rest identified, and the last person is never enrolled and should be
-    rejected. Prints, per classifier (like thesis figure 7.9): training and test accuracy, the
-    share of known probes rejected, how many of the unknown person's scans were rejected, and
-    the detection-and-identification rate (DIR) at a few false-positive identification rates.
+    FOLDER holds one sub-folder per person with that person's scans in order
+    (person/frame.png, with .intrinsics.json sidecars where the camera is not Kinect v1). Without
+    FOLDER, PEOPLE synthetic people with SCANS Kinect v1 scans each are made (as `pointface
+    synth` makes them). Every scan is fitted; then each person in turn is the stranger: the
+    first ENROLLED well-fitted frames of everyone else are enrolled, their other frames are
+    identified, and all of the stranger's frames should be rejected. Per classifier: rank-1
+    (closed set), false rejections, strangers rejected (at the gate calibrated to 5 % false
+    rejections), open-set accuracy and the detection-and-identification rate (DIR) at 1, 5 and
+    10 % false-positive identification rates.
 
     \b
     Examples:
+      pointface evaluate data/people --enrolled 5 --fits fits.csv --plot det.png
       pointface evaluate --people 9 --scans 12
-      pointface evaluate --model ICT-FaceKit/FaceXModel --hair-mm 8 --plot eval.png --csv eval
+      pointface evaluate --model ICT-FaceKit/FaceXModel --hair-mm 8 --csv eval
     """
-    from .evaluation import fit_people, thesis_protocol
-    from .models import load_model
+    from .dataset import fit_dataset, person_frames, read_fit_table, write_fit_table
+    from .evaluation import fit_people, open_set_protocol
 
-    model = load_model(model_path)
+    _check_writable(plot, f"{csv_prefix}_summary.csv" if csv_prefix else None,
+                    fits_path if fits_path is not None and not fits_path.exists() else None)
     settings = _fit_settings(method, components, seed)
-    total = people * scans if scans else None
-    bar = None
-    if not quiet and sys.stderr.isatty():
-        from tqdm import tqdm
-        bar = tqdm(total=total, desc="fit synthetic scans", unit="scan", file=sys.stderr)
-    try:
-        fits = fit_people(model, people, scans, settings, seed=seed, hair_mm=hair_mm,
-                          progress=bar.update if bar else None)
-    finally:
-        if bar:
-            bar.close()
-    summary, scores = thesis_protocol(fits, enrolled_scans=enrolled)
-    click.echo(f"{model.name}: {people} people, {len(fits)} scans, {settings.method} with "
-               f"{settings.components} components; median delta_r "
-               f"{fits.delta_r_percent.median():.2f} %, median shape RMSE "
-               f"{fits.shape_rmse_mm.median():.2f} mm, median fit {fits.fit_s.median():.2f} s")
-    shown = summary.copy()
-    for col in ("train_accuracy", "test_accuracy", "known_rejected", "dir_at_fpir_0",
-                "dir_at_fpir_0.1", "dir_at_fpir_0.25"):
-        shown[col] = (100 * shown[col]).map(lambda v: f"{v:.1f} %")
-    shown["unknown_rejected"] = [f"{r} of {n}" for r, n in zip(summary.unknown_rejected, summary.unknown_probes)]
-    shown = shown.drop(columns=["unknown_probes", "threshold"])
-    click.echo(shown.to_string(index=False))
+    if fits_path is not None and fits_path.exists():
+        fits = read_fit_table(fits_path)
+    else:
+        pairs = person_frames(folder) if folder else None
+        bar = _bar(len(pairs) if pairs else people * scans, "fit", quiet)
+        try:
+            if pairs:
+                fits = fit_dataset(pairs, model_path or "default", settings, intrinsics_spec=intrinsics,
+                                   workers=workers, on_done=(lambda _: bar.update(1)) if bar else None)
+            else:
+                from .models import load_model
+
+                fits = fit_people(load_model(model_path), people, scans, settings, seed=seed,
+                                  hair_mm=hair_mm, progress=bar.update if bar else None)
+        finally:
+            if bar:
+                bar.close()
+        if fits_path is not None:
+            write_fit_table(fits, fits_path)
+    summary, scores = open_set_protocol(fits, enrolled=enrolled)
+    if summary.empty:
+        raise PointfaceError("no person has a well-fitted frame to enrol; nothing to evaluate")
+    if as_json:
+        click.echo(json.dumps(json.loads(summary.to_json(orient="records")), indent=2))
+    else:
+        ok = fits.status == "ok"
+        click.echo(f"{fits.person.nunique()} people, {len(fits)} scans, {int(ok.sum())} fitted "
+                   f"({len(fits) - int(ok.sum())} without a plausible face); {enrolled} enrolled "
+                   "per person, each person in turn the stranger")
+        shown = summary.drop(columns=["folds", "no_face_frames"]).copy()
+        for col in shown.columns:
+            if col not in ("classifier", "known_probes", "stranger_probes"):
+                shown[col] = (100 * shown[col]).map(lambda v: f"{v:.1f} %")
+        click.echo(shown.to_string(index=False))
     if csv_prefix:
         summary.to_csv(f"{csv_prefix}_summary.csv", index=False)
         scores.to_csv(f"{csv_prefix}_scores.csv", index=False)
     if plot:
         from .plots import recognition_figure
 
-        best = summary.sort_values("test_accuracy", ascending=False).classifier.iloc[0]
+        best = summary.sort_values("rank1", ascending=False).classifier.iloc[0]
         recognition_figure(scores, best, plot)
 
 

@@ -28,7 +28,7 @@ def shape_rmse(model: MorphableModel, fitted_alpha, true_alpha, *, region: str =
     return float(np.sqrt(np.mean(np.sum((aligned - truth) ** 2, axis=1))))
 
 
-# ---- the thesis's recognition protocol (chapter 7) on synthetic people -----------------------
+# ---- the thesis's recognition protocol (chapter 7), on real or synthetic people -----------------
 
 def synthetic_people(model: MorphableModel, people: int, scans: int, *, seed: int = 0,
                      hair_mm: float = 0.0, scan_range=(10, 15)):
@@ -44,90 +44,112 @@ def synthetic_people(model: MorphableModel, people: int, scans: int, *, seed: in
         for s in range(count):
             depth, truth = synthesize(model, rng=rng, coefficients=identity,
                                       hair_mm=hair_mm if s % 2 else 0.0)
-            yield f"person{p + 1}", s, depth, truth
+            yield f"person{p + 1:02d}", s, depth, truth
 
 
-def fit_people(model, people, scans, fit_options, *, seed=0, hair_mm=0.0, progress=None):
-    """Fit every synthetic scan; a DataFrame with person, scan, coefficients, metrics."""
+def fit_people(model, people, scans, fit_options, *, seed=0, hair_mm=0.0, progress=None,
+               scan_model=None):
+    """Fit `model` to every synthetic scan: a fit table (see dataset.py) with the shape RMSE
+    against the truth as one more column. `scan_model` makes the people (default: `model`
+    itself, the best case); with another model the people lie outside the fitted span and the
+    shape RMSE is not defined (NaN)."""
     import pandas as pd
 
     from .camera import KINECT_V1
+    from .dataset import fit_row
     from .depth import DepthMap, check_depth_map, preprocess
     from .fitting import fit
 
     rows = []
-    for person, s, depth, truth in synthetic_people(model, people, scans, seed=seed, hair_mm=hair_mm):
+    maker = scan_model or model
+    for person, s, depth, truth in synthetic_people(maker, people, scans, seed=seed, hair_mm=hair_mm):
         face = preprocess(DepthMap(check_depth_map(depth, source=f"{person}/{s}"), KINECT_V1))
         result = fit(face, model, fit_options)
-        if not result.ok:  # a refused fit has no identity to classify; counted by the caller
-            rows.append({"person": person, "scan": s, "status": result.status,
-                         "coefficients": None, "delta_r_percent": np.nan, "shape_rmse_mm": np.nan,
-                         "fit_s": result.timings["fit_s"]})
-            continue
-        rows.append({"person": person, "scan": s, "status": result.status,
-                     "coefficients": np.array(result.shape_coefficients),
-                     "delta_r_percent": result.metrics["relative_error_percent"],
-                     "shape_rmse_mm": shape_rmse(model, result.shape_coefficients, truth["shape_coefficients"]),
-                     "fit_s": result.timings["fit_s"]})
+        row = fit_row(result, person=person, scan=f"{person}/{s:02d}")
+        row["shape_rmse_mm"] = (shape_rmse(model, result.shape_coefficients, truth["shape_coefficients"])
+                                if result.ok and maker is model else np.nan)
+        rows.append(row)
         if progress:
             progress(1)
     return pd.DataFrame(rows)
 
 
-def thesis_protocol(fits, *, enrolled_scans: int = 7, classifiers=None, target_frr: float = 0.05):
-    """The thesis's split: the first `enrolled_scans` scans of every person but the last are
-    enrolled, their other scans are probes, the last person is never enrolled.
+FPIRS = (0.01, 0.05, 0.1)
 
-    Returns (summary, scores): per classifier the training and test accuracy (closed set), the
-    share of known probes and of the unknown person's scans rejected at the threshold
-    calibrated (leave-one-out, target_frr) on the enrolled scans, and DIR at a few FPIR; and one
-    row per probe and classifier.
+
+def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: float = 0.05,
+                      quality_weights: bool = True):
+    """The thesis's protocol with every person in turn as the stranger.
+
+    `fits` is a fit table (dataset.py: person, status, quality, a1..aN in frame order). For each
+    fold one person is held out; the first `enrolled` well-fitted frames of every other person are
+    enrolled, their remaining frames are probes, and all the held-out person's frames are
+    strangers who should be rejected. Frames whose fit failed are never enrolled; as probes they
+    count as answered "no face" (neither right nor wrong, reported apart).
+
+    Returns (summary, scores): per classifier, over all folds, the rank-1 rate of the known
+    probes, the share of them falsely rejected by the calibrated gate, the share of strangers
+    rejected, the share of known probes both accepted and right (open-set accuracy), DIR at a few
+    FPIR, and the probes answered "no face"; and one row per probe, fold and classifier (the gate
+    distance is the score: lower is more like the claimed person).
     """
     import pandas as pd
 
-    from .recognition import CLASSIFIERS, calibrate_threshold, identify, make_classifier
+    from .dataset import coefficient_matrix
+    from .recognition import CLASSIFIERS
+    from .recognition.openset import Identifier
 
     names = classifiers or list(CLASSIFIERS)
-    people = sorted(fits.person.unique(), key=lambda p: int(p.replace("person", "")) if p.startswith("person") and p[6:].isdigit() else 0)
-    unknown = people[-1]
-    known = fits.person != unknown
-    train = fits[known & (fits.scan < enrolled_scans)]
-    probes = fits[known & (fits.scan >= enrolled_scans)]
-    impostors = fits[~known]
-    X, y = np.stack(train.coefficients), train.person.to_numpy()
-    summary, score_rows = [], []
-    for name in names:
-        clf = make_classifier(name).fit(X, y)
-        threshold = calibrate_threshold(name, X, y, target_frr)
-        train_acc = float((clf.predict(X) == y).mean())
-        result = {"classifier": name, "train_accuracy": train_acc, "threshold": threshold}
-        known_matches = identify(clf, np.stack(probes.coefficients), threshold) if len(probes) else []
-        unknown_matches = identify(clf, np.stack(impostors.coefficients), threshold) if len(impostors) else []
-        correct = np.array([m.best == t for m, t in zip(known_matches, probes.person)])
-        known_scores = np.array([m.score for m in known_matches])
-        unknown_scores = np.array([m.score for m in unknown_matches])
-        result["test_accuracy"] = float(correct.mean()) if len(correct) else float("nan")
-        result["known_rejected"] = float(np.mean(known_scores < threshold)) if len(known_scores) else float("nan")
-        result["unknown_rejected"] = int(np.sum(unknown_scores < threshold))
-        result["unknown_probes"] = int(len(unknown_scores))
-        for fpir in (0.0, 0.1, 0.25):
-            result[f"dir_at_fpir_{fpir:g}"] = detection_identification_rate(known_scores, correct, unknown_scores, fpir)
-        summary.append(result)
-        for (truth, match) in list(zip(probes.person, known_matches)) + list(zip(impostors.person, unknown_matches)):
-            score_rows.append({"classifier": name, "truth": truth, "enrolled": truth != unknown,
-                               "best": match.best, "score": match.score,
-                               "accepted": match.person is not None})
-    return pd.DataFrame(summary), pd.DataFrame(score_rows)
+    fits = fits.reset_index(drop=True)
+    ok = (fits.status == "ok").to_numpy()
+    X = coefficient_matrix(fits)
+    weights = fits.quality.to_numpy(float) if quality_weights else np.ones(len(fits))
+    ok_rank = fits[ok].groupby("person").cumcount().reindex(fits.index)  # frames are in order
+    enrol_mask = ok & (ok_rank.to_numpy() < enrolled)
+    people = sorted(fits.person.unique())
+    score_rows = []
+    for stranger in people:
+        train = enrol_mask & (fits.person != stranger).to_numpy()
+        probes = ~enrol_mask & ok
+        if len(set(fits.person[train])) < 1:
+            continue
+        for name in names:
+            ident = Identifier(name, target_frr).fit(X[train], fits.person[train], weights[train])
+            matches = ident.identify(X[probes])
+            for i, m in zip(np.flatnonzero(probes), matches):
+                truth = fits.person.iloc[i]
+                score_rows.append({"classifier": name, "stranger": stranger, "scan": fits.scan.iloc[i],
+                                   "truth": truth, "enrolled": truth != stranger,
+                                   "best": m.best, "correct": m.best == truth, "distance": m.distance,
+                                   "threshold": m.threshold, "accepted": m.person is not None})
+    scores = pd.DataFrame(score_rows)
+    failed = fits[~ok]
+    summary = []
+    for name, group in scores.groupby("classifier", sort=False):
+        known, strangers = group[group.enrolled], group[~group.enrolled]
+        row = {"classifier": name, "folds": group.stranger.nunique(),
+               "known_probes": len(known), "stranger_probes": len(strangers),
+               "rank1": known.correct.mean(),
+               "false_rejection": 1 - known.accepted.mean(),
+               "strangers_rejected": 1 - strangers.accepted.mean() if len(strangers) else np.nan,
+               "open_set_accuracy": (known.correct & known.accepted).mean()}
+        for fpir in FPIRS:
+            row[f"dir_at_fpir_{fpir:g}"] = detection_identification_rate(
+                -known.distance.to_numpy(), known.correct.to_numpy(), -strangers.distance.to_numpy(), fpir)
+        row["no_face_frames"] = len(failed)
+        summary.append(row)
+    return pd.DataFrame(summary), scores
 
 
 def detection_identification_rate(known_scores, correct, unknown_scores, fpir: float) -> float:
     """DIR: share of known probes identified correctly with a score above the threshold at which
-    at most `fpir` of the unknown probes are (falsely) accepted."""
+    at most `fpir` of the unknown probes are (falsely) accepted (scores: higher is more similar)."""
+    known_scores, correct = np.asarray(known_scores), np.asarray(correct, bool)
     if len(known_scores) == 0:
         return float("nan")
     if len(unknown_scores) == 0:
         return float(np.mean(correct))
-    ranked = np.sort(unknown_scores)[::-1]
+    ranked = np.sort(np.asarray(unknown_scores))[::-1]
     allowed = int(np.floor(fpir * len(ranked)))
     threshold = ranked[allowed] if allowed < len(ranked) else -np.inf
     return float(np.mean(correct & (known_scores > threshold)))

@@ -51,15 +51,16 @@ def fit_figure(scan_mm: np.ndarray, model_mm: np.ndarray, path, *, title: str = 
 
 
 def recognition_figure(scores, classifier: str, path) -> None:
-    """Confusion matrix of one classifier's probes and the DET-like ROC of every classifier:
-    correct identification of known people against false acceptance of the unknown person."""
+    """Confusion matrix of one classifier's known probes, and the open-set DET curve of every
+    classifier: known probes missed (not identified, or rejected) against strangers accepted,
+    as the gate's distance threshold is swept. `scores` as `evaluation.open_set_protocol` returns."""
     import numpy as np
 
     plt = _pyplot()
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 5))
-    part = scores[scores.classifier == classifier]
+    part = scores[(scores.classifier == classifier) & scores.enrolled]
     labels = sorted(set(part.truth) | set(part.best))
-    index = {l: i for i, l in enumerate(labels)}
+    index = {label: i for i, label in enumerate(labels)}
     matrix = np.zeros((len(labels), len(labels)), int)
     for t, b in zip(part.truth, part.best):
         matrix[index[t], index[b]] += 1
@@ -70,18 +71,21 @@ def recognition_figure(scores, classifier: str, path) -> None:
         if n:
             ax1.text(j, i, str(n), ha="center", va="center", fontsize=7)
     ax1.set_xlabel("best match")
-    ax1.set_ylabel("true person (last: never enrolled)")
-    ax1.set_title(f"confusion, {classifier}")
-    for name, group in scores.groupby("classifier"):
-        known = group[group.enrolled]
-        unknown = group[~group.enrolled]
-        thresholds = np.sort(group.score.unique())[::-1]
-        fpir = [np.mean(unknown.score >= t) if len(unknown) else 0 for t in thresholds]
-        dir_ = [np.mean((known.score >= t) & (known.truth == known.best)) for t in thresholds]
-        ax2.step(fpir, dir_, where="post", label=name)
-    ax2.set_xlabel("false positive identification rate (unknown person accepted)")
-    ax2.set_ylabel("detection and identification rate")
-    ax2.set_title("open-set ROC")
+    ax1.set_ylabel("true person")
+    ax1.set_title(f"confusion of known probes (all folds), {classifier}")
+    for name, group in scores.groupby("classifier", sort=False):
+        known, strangers = group[group.enrolled], group[~group.enrolled]
+        if not len(known) or not len(strangers):
+            continue
+        limits = np.concatenate([[-np.inf], np.sort(group.distance.unique()), [np.inf]])
+        fpir = [np.mean(strangers.distance <= t) for t in limits]
+        fnir = [1 - np.mean(known.correct & (known.distance <= t)) for t in limits]
+        ax2.plot(fpir, fnir, label=name)
+    ax2.set_xlabel("false positive identification rate (strangers accepted)")
+    ax2.set_ylabel("false negative identification rate (known probes missed)")
+    ax2.set_xlim(0, 1)
+    ax2.set_ylim(0, 1)
+    ax2.set_title("open-set DET (gate distance swept)")
     ax2.legend(fontsize=8)
     ax2.grid(alpha=0.3)
     save_figure(fig, path)

@@ -1,4 +1,5 @@
 import json
+import sqlite3
 import threading
 
 import numpy as np
@@ -8,55 +9,96 @@ from sklearn.utils.estimator_checks import check_estimator
 
 from pointface.cli import cli
 from pointface.errors import GalleryError
-from pointface.evaluation import thesis_protocol
+from pointface.evaluation import open_set_protocol
 from pointface.fitting import FitResult
 from pointface.pose import Pose
-from pointface.recognition import (Gallery, MinimumDistanceClassifier, SVMClassifier,
-                                   WeightedDistanceClassifier, calibrate_threshold, identify,
-                                   make_classifier)
+from pointface.recognition import (CLASSIFIERS, Gallery, Identifier, MinimumDistanceClassifier,
+                                   SVMClassifier, WeightedDistanceClassifier,
+                                   WhitenedDistanceClassifier, make_classifier)
+from pointface.recognition.classifiers import classifier_from_state, get_state
 
 
-def _people(n_people=4, n_scans=6, noise=0.15, seed=0):
+def _people(n_people=4, n_scans=6, noise=0.15, seed=0, k=10):
     rng = np.random.default_rng(seed)
-    centres = rng.normal(0, 1, (n_people, 10))
-    X = np.concatenate([c + rng.normal(0, noise, (n_scans, 10)) for c in centres])
+    centres = rng.normal(0, 1, (n_people, k))
+    X = np.concatenate([c + rng.normal(0, noise, (n_scans, k)) for c in centres])
     y = np.repeat([f"p{i}" for i in range(n_people)], n_scans)
     return X, y
 
 
 @pytest.mark.parametrize("estimator", [MinimumDistanceClassifier(), WeightedDistanceClassifier(),
-                                       SVMClassifier(kernel="linear")])
+                                       WhitenedDistanceClassifier(), SVMClassifier(kernel="linear")])
 def test_sklearn_estimator_checks(estimator):
-    check_estimator(estimator)
+    # The fits' quality weights are reliabilities, not repeat counts: a scan weighted 2 is not two
+    # scans (the effective number of scans and the covariance's degrees of freedom differ).
+    check_estimator(estimator, expected_failed_checks={
+        "check_sample_weight_equivalence_on_dense_data": "reliability weights, not repeat counts"})
 
 
-@pytest.mark.parametrize("name", ["min-distance", "weighted", "svm-linear", "svm-quadratic", "svm"])
-def test_classifiers_separate_people(name):
+@pytest.mark.parametrize("name", list(CLASSIFIERS))
+def test_classifiers_separate_people_and_survive_their_state(name):
     X, y = _people()
     clf = make_classifier(name).fit(X[::2], y[::2])
     assert (clf.predict(X[1::2]) == y[1::2]).mean() == 1.0
     assert clf.class_scores(X[:3]).shape == (3, 4)
+    params, arrays = get_state(clf)
+    json.dumps(params)  # plain data
+    again = classifier_from_state(json.loads(json.dumps(params)), arrays)
+    assert np.allclose(again.class_scores(X), clf.class_scores(X))
 
 
-def test_unknown_is_rejected_at_calibrated_threshold():
-    X, y = _people(n_people=5)
-    known, stranger = y != "p4", y == "p4"
-    threshold = calibrate_threshold("min-distance", X[known], y[known], 0.05)
-    clf = make_classifier("min-distance").fit(X[known], y[known])
-    matches = identify(clf, X[stranger], threshold)
-    assert all(m.person is None for m in matches)
-    assert all(m.person is not None for m in identify(clf, X[known], threshold))
+@pytest.mark.parametrize("kernel", ["linear", "quadratic", "polynomial"])
+def test_svm_decision_values_are_scikit_learns(kernel):
+    """The SVMs' scores are computed from stored support vectors, not by scikit-learn: they must
+    be what scikit-learn's own SVC says."""
+    from sklearn.svm import SVC
+
+    from pointface.recognition.classifiers import KERNELS
+
+    X, y = _people(noise=0.6)
+    clf = SVMClassifier(kernel=kernel).fit(X, y)
+    reference = SVC(C=clf.C, gamma=clf.gamma_, **KERNELS[kernel]).fit(X, y == "p2")
+    assert np.allclose(clf.class_scores(X)[:, 2], reference.decision_function(X), atol=1e-6)
 
 
-def _result(coefficients, fingerprint="abc"):
-    return FitResult(tuple(coefficients), (), Pose(), {"relative_error_percent": 1.0}, {}, "gauss-newton",
-                     "m", "default", fingerprint, {"fit_s": 0.1})
+@pytest.mark.parametrize("name", list(CLASSIFIERS))
+def test_stranger_rejected_by_every_classifier_even_with_one_person_enrolled(name):
+    X, y = _people(n_people=5, n_scans=8, noise=0.15)
+    for enrolled in (["p0"], ["p0", "p1", "p2", "p3"]):
+        known = np.isin(y, enrolled)
+        identifier = Identifier(name).fit(X[known], y[known])
+        strangers = identifier.identify(X[y == "p4"])
+        assert all(m.person is None for m in strangers), (enrolled, strangers[0])
+        genuine = identifier.identify(X[known])
+        assert np.mean([m.person == t for m, t in zip(genuine, y[known])]) >= 0.85
 
 
-SETTINGS = {"model_path": "default", "model_fingerprint": "abc", "method": "gauss-newton", "components": 3}
+def test_gate_threshold_is_calibrated_to_the_target_false_rejection():
+    X, y = _people(n_people=6, n_scans=40, noise=0.3, seed=3)
+    train = np.tile(np.arange(40) < 20, 6)
+    identifier = Identifier("whitened", target_frr=0.1).fit(X[train], y[train])
+    rejected = np.mean([m.person is None for m in identifier.identify(X[~train])])
+    assert 0.02 <= rejected <= 0.25
 
 
-def test_gallery_transactions_duplicates_and_model_check(tmp_path):
+def test_fused_frames_answer_once():
+    X, y = _people(noise=0.4)
+    identifier = Identifier("whitened").fit(X[::2], y[::2])
+    match = identifier.identify_fused(X[1::2][y[1::2] == "p1"])
+    assert match.person == "p1"
+
+
+def _result(coefficients, fingerprint="abc", status="ok"):
+    return FitResult(tuple(map(float, coefficients)), (), Pose(), {"relative_error_percent": 1.0}, {},
+                     "gauss-newton", "m", "default", fingerprint, {"fit_s": 0.1}, status=status,
+                     checks={"inlier_share": 0.9, "robust_residual_mm": 1.0})
+
+
+SETTINGS = {"model_path": "default", "model_fingerprint": "abc", "method": "gauss-newton",
+            "components": 3, "band": "auto"}
+
+
+def test_gallery_transactions_duplicates_and_settings_checks(tmp_path):
     g = Gallery(tmp_path / "g.sqlite")
     added, dup = g.enrol("alice", [("a.png", "h1", _result([1, 2, 3])), ("b.png", "h2", _result([1, 2, 4]))], SETTINGS)
     assert added == 2 and not dup
@@ -64,11 +106,19 @@ def test_gallery_transactions_duplicates_and_model_check(tmp_path):
     assert added == 0 and dup == ["a.png"]
     with pytest.raises(GalleryError, match="fitted with model"):
         g.enrol("bob", [("c.png", "h3", _result([0, 0, 0]))], {**SETTINGS, "model_fingerprint": "zzz"})
-    assert [p for p, _ in g.people()] == ["alice"]  # the refused enrolment left nothing behind
-    with pytest.raises(GalleryError, match="fitted with model"):
-        g.check_model("zzz")
-    X, y = g.samples()
-    assert X.shape == (2, 3) and list(y) == ["alice", "alice"]
+    with pytest.raises(GalleryError, match="c.png: not enrolled: fitted with another model"):
+        g.enrol("bob", [("c.png", "h3", _result([0, 0, 0], fingerprint="zzz"))], SETTINGS)
+    with pytest.raises(GalleryError, match="2 coefficients, the gallery has 3"):
+        g.enrol("bob", [("c.png", "h3", _result([0, 0]))], SETTINGS)
+    with pytest.raises(GalleryError, match="not ok"):
+        g.enrol("bob", [("c.png", "h3", _result([0, 0, 0], status="no-face"))], SETTINGS)
+    with pytest.raises(GalleryError, match="components 3, not 10"):
+        g.check_settings({**SETTINGS, "components": 10})
+    with pytest.raises(GalleryError, match="band auto"):
+        g.check_settings({**SETTINGS, "band": [700, 800]})
+    assert [p for p, _ in g.people()] == ["alice"]  # the refused enrolments left nothing behind
+    X, y, w = g.samples()
+    assert X.shape == (2, 3) and list(y) == ["alice", "alice"] and np.all((w > 0) & (w <= 1))
     assert g.remove("alice") == 2
     with pytest.raises(GalleryError, match="no person 'alice'"):
         g.remove("alice")
@@ -79,7 +129,10 @@ def test_interrupted_enrolment_leaves_gallery_unchanged(tmp_path):
     g.enrol("alice", [("a.png", "h1", _result([1, 2, 3]))], SETTINGS)
 
     class Broken:
-        shape_coefficients = (1.0,)
+        ok = True
+        status = "ok"
+        model_fingerprint = "abc"
+        shape_coefficients = (1.0, 2.0, 3.0)
         pose = property(lambda self: (_ for _ in ()).throw(RuntimeError("interrupted")))
 
     with pytest.raises(RuntimeError):
@@ -87,44 +140,147 @@ def test_interrupted_enrolment_leaves_gallery_unchanged(tmp_path):
     assert [p for p, _ in g.people()] == ["alice"] and len(g.samples()[0]) == 1
 
 
-def test_two_processes_enrol_at_once(tmp_path):
+def _enrol_people(g, names, seed=0, scans=4):
+    rng = np.random.default_rng(seed)
+    centres = {}
+    for n, name in enumerate(names):
+        centres[name] = rng.normal(0, 1.5, 3)
+        g.enrol(name, [(f"{name}{s}.png", f"{name}-{seed}-{s}", _result(centres[name] + rng.normal(0, 0.1, 3)))
+                       for s in range(scans)], SETTINGS)
+    return centres
+
+
+def test_removed_person_and_new_enrolment_retrain_the_cached_identifier(tmp_path):
+    """The issue's case: enrol alice and bob, remove bob, enrol carol: carol is carol (rowids
+    are reused by SQLite; the cache key must not be built from them)."""
+    g = Gallery(tmp_path / "g.sqlite")
+    centres = _enrol_people(g, ["alice", "bob"])
+    assert g.identifier("whitened", 0.05).identify(centres["bob"])[0].person == "bob"
+    g.remove("bob")
+    carol = _enrol_people(g, ["carol"], seed=5)["carol"]
+    assert g.identifier("whitened", 0.05).identify(carol)[0].person == "carol"
+    again = Gallery(tmp_path / "g.sqlite", create=False, readonly=True)
+    assert sorted(again.identifier("whitened", 0.05).classes_) == ["alice", "carol"]
+
+
+def test_a_pickle_planted_in_the_gallery_is_never_loaded(tmp_path):
+    import pickle
+
+    marker = tmp_path / "marker"
+
+    class Payload:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
     path = tmp_path / "g.sqlite"
-    Gallery(path)
-    errors = []
-
-    def worker(i):
-        try:
-            g = Gallery(path)
-            for j in range(10):
-                g.enrol(f"p{i}", [(f"{i}-{j}.png", f"h{i}-{j}", _result([i, j, 0]))], SETTINGS)
-        except Exception as exc:  # pragma: no cover - reported below
-            errors.append(exc)
-
-    threads = [threading.Thread(target=worker, args=(i,)) for i in range(2)]
-    [t.start() for t in threads]
-    [t.join() for t in threads]
-    assert not errors and len(Gallery(path).samples()[0]) == 20
+    g = Gallery(path)
+    centres = _enrol_people(g, ["alice", "bob"])
+    g.identifier("whitened", 0.05)
+    g.db.execute("UPDATE identifiers SET arrays = ?", (pickle.dumps(Payload()),))
+    g.close()
+    match = Gallery(path, readonly=True).identifier("whitened", 0.05).identify(centres["alice"])[0]
+    assert match.person == "alice" and not marker.exists()
 
 
-def test_corrupt_database_is_refused(tmp_path):
+def test_a_foreign_database_is_refused_untouched(tmp_path):
+    other = tmp_path / "other-app.sqlite"
+    db = sqlite3.connect(other)
+    db.execute("CREATE TABLE invoices (id INTEGER PRIMARY KEY, total REAL)")
+    db.commit()
+    db.close()
+    before = other.read_bytes()
+    out = CliRunner().invoke(cli, ["gallery", "list", "--db", str(other)])
+    assert out.exit_code == 2 and "not a pointface gallery" in out.output
+    assert "Traceback" not in out.output and out.output.count("\n") == 1
+    with pytest.raises(GalleryError, match="not a pointface gallery"):
+        Gallery(other)  # not even when enrolling
+    assert other.read_bytes() == before
     bad = tmp_path / "bad.sqlite"
     bad.write_bytes(b"this is not sqlite" * 100)
     with pytest.raises(GalleryError, match="not a pointface gallery"):
         Gallery(bad)
-    out = CliRunner().invoke(cli, ["gallery", "list", "--db", str(bad)])
-    assert out.exit_code == 2 and "Traceback" not in out.output
+
+
+def test_a_pointface_01_gallery_keeps_its_fits_and_loses_its_pickles(tmp_path):
+    path = tmp_path / "old.sqlite"
+    db = sqlite3.connect(path)
+    db.executescript("""
+        CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+        CREATE TABLE people (id INTEGER PRIMARY KEY, name TEXT NOT NULL UNIQUE, created TEXT NOT NULL);
+        CREATE TABLE scans (id INTEGER PRIMARY KEY, person_id INTEGER NOT NULL, path TEXT NOT NULL,
+            sha256 TEXT NOT NULL, coefficients TEXT NOT NULL, pose TEXT NOT NULL, metrics TEXT NOT NULL,
+            method TEXT NOT NULL, model_fingerprint TEXT NOT NULL, fitted_at TEXT NOT NULL,
+            UNIQUE (person_id, sha256));
+        CREATE TABLE classifiers (name TEXT PRIMARY KEY, content TEXT NOT NULL, threshold REAL NOT NULL,
+            blob BLOB NOT NULL);
+        INSERT INTO meta VALUES ('schema_version', '1');
+        INSERT INTO people VALUES (1, 'alice', 'then');
+        INSERT INTO scans VALUES (1, 1, 'a.png', 'h', '[1, 2, 3]', '{}', '{}', 'gauss-newton', 'abc', 'then');
+        INSERT INTO classifiers VALUES ('svm', 'x', 0, x'80');
+    """)
+    db.close()
+    assert Gallery(path, readonly=True).samples()[0].tolist() == [[1, 2, 3]]
+    g = Gallery(path)
+    assert g.samples()[0].tolist() == [[1, 2, 3]]
+    assert "classifiers" not in {r[0] for r in g.db.execute("SELECT name FROM sqlite_master")}
+
+
+def test_corrupt_cells_are_one_line_errors(tmp_path):
+    g = Gallery(tmp_path / "g.sqlite")
+    _enrol_people(g, ["alice"])
+    g.db.execute("UPDATE scans SET coefficients = 'nonsense' WHERE id = 1")
+    with pytest.raises(GalleryError, match="coefficients.*not a list of numbers"):
+        g.samples()
+    g.db.execute("UPDATE meta SET value = '{bad' WHERE key = 'settings'")
+    with pytest.raises(GalleryError, match="settings are not readable"):
+        g.settings()
+
+
+def test_two_processes_create_and_enrol_at_once(tmp_path):
+    path = tmp_path / "new" / "g.sqlite"
+    errors = []
+    start = threading.Barrier(4)
+
+    def worker(i):
+        try:
+            start.wait()
+            g = Gallery(path)
+            for j in range(5):
+                g.enrol(f"p{i}", [(f"{i}-{j}.png", f"h{i}-{j}", _result([i, j, 0]))], SETTINGS)
+        except Exception as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=worker, args=(i,)) for i in range(4)]
+    [t.start() for t in threads]
+    [t.join() for t in threads]
+    assert not errors and len(Gallery(path).samples()[0]) == 20
+    assert sorted(p.name for p in path.parent.iterdir()) == ["g.sqlite", "g.sqlite-shm", "g.sqlite-wal"] or \
+        [p.name for p in path.parent.iterdir() if p.name.endswith(".new")] == []
+
+
+def test_names_are_stored_as_given_and_printed_escaped(tmp_path):
+    db = tmp_path / "g.sqlite"
+    g = Gallery(db)
+    g.enrol("eve\nmallory\t3 scan(s)", [("e.png", "h", _result([1, 2, 3]))], SETTINGS)
+    assert g.people()[0][0] == "eve\nmallory\t3 scan(s)"
+    out = CliRunner().invoke(cli, ["gallery", "list", "--db", str(db)])
+    people_lines = out.output.splitlines()[1:]
+    assert people_lines == ["eve\\nmallory\\t3 scan(s)\t1 scan(s)"]
 
 
 def test_protocol_on_separable_people():
     import pandas as pd
 
     X, y = _people(n_people=5, n_scans=10)
-    fits = pd.DataFrame({"person": [f"person{int(p[1:]) + 1}" for p in y],
-                         "scan": np.tile(np.arange(10), 5), "coefficients": list(X)})
-    summary, scores = thesis_protocol(fits, classifiers=["min-distance", "svm-linear"])
-    assert (summary.test_accuracy == 1.0).all()
-    # A distance rejects a stranger far from everyone; a linear SVM's score need not drop there.
-    assert summary.set_index("classifier").unknown_rejected["min-distance"] == 10
+    fits = pd.DataFrame({"person": y, "scan": [f"{p}/{i}" for p, i in zip(y, np.tile(np.arange(10), 5))],
+                         "status": "ok", "quality": 1.0,
+                         **{f"a{i + 1}": X[:, i] for i in range(X.shape[1])}})
+    fits.loc[3, "status"] = "no-face"
+    summary, scores = open_set_protocol(fits, classifiers=["min-distance", "whitened", "svm-linear"])
+    summary = summary.set_index("classifier")
+    assert (summary.rank1 == 1.0).all() and (summary.folds == 5).all()
+    assert (summary.strangers_rejected == 1.0).all()
+    assert not scores.scan.eq("p0/3").any()  # a failed fit is neither enrolled nor a probe
 
 
 def test_enrol_identify_cli_end_to_end(tmp_path):
@@ -142,12 +298,20 @@ def test_enrol_identify_cli_end_to_end(tmp_path):
     assert out.exit_code == 0 and "enrolled 2 scan(s) of alice" in out.output and "skipped" in out.output
     out = runner.invoke(cli, ["enrol", "alice", str(tmp_path / "alice0.png"), "--db", db])
     assert "already enrolled" in out.output
+    out = runner.invoke(cli, ["enrol", "bob", str(tmp_path / "bob0.png"), "--db", db, "--components", "10"])
+    assert out.exit_code == 2 and "components 20, not 10" in out.output
     runner.invoke(cli, ["enrol", "bob", str(tmp_path / "bob0.png"), str(tmp_path / "bob1.png"), "--db", db])
+    out = runner.invoke(cli, ["identify", str(tmp_path / "alice2.png"), "--db", db, "--components", "10"])
+    assert out.exit_code == 2 and out.output.count("\n") == 1 and "Traceback" not in out.output
     out = runner.invoke(cli, ["identify", str(tmp_path / "alice2.png"), str(tmp_path / "bob2.png"),
                               "--db", db, "--json", str(tmp_path / "out.json")])
     assert out.exit_code == 0, out.output
     data = json.loads((tmp_path / "out.json").read_text())
     assert [d["best_match"] for d in data] == ["alice", "bob"]
-    assert {"scan", "person", "score"} <= set(data[0])
+    assert {"scan", "person", "distance", "threshold", "fits"} <= set(data[0])
+    out = runner.invoke(cli, ["identify", "--fuse", str(tmp_path / "bob1.png"), str(tmp_path / "bob2.png"),
+                              "--db", db, "--json", "-"])
+    fused = json.loads(out.output)
+    assert out.exit_code == 0 and len(fused) == 1 and fused[0]["best_match"] == "bob"
     out = runner.invoke(cli, ["gallery", "export", str(tmp_path / "fits.csv"), "--db", db])
     assert out.exit_code == 0 and (tmp_path / "fits.csv").read_text().startswith("person,")

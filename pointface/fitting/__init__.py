@@ -2,7 +2,8 @@
 from .fit import fit, fit_scan, fitted_depth, fitted_mesh
 from .quality import QualityLimits
 from .problem import FitProblem
-from .result import DEFAULT_METHOD, METHODS, SEARCH_METHODS, FitOptions, FitResult
+from .result import (DEFAULT_METHOD, METHODS, SEARCH_METHODS, FitOptions, FitResult,
+                     default_components)
 
 __all__ = ["fit", "fit_scan", "QualityLimits", "fitted_depth", "fitted_mesh", "FitProblem", "FitOptions", "FitResult", "METHODS",
-           "SEARCH_METHODS", "DEFAULT_METHOD"]
+           "SEARCH_METHODS", "DEFAULT_METHOD", "default_components"]

@@ -37,6 +37,7 @@ class Level:
     occluder_k : Tukey's c, in robust scales, for scan points in front of the model (0: Huber on
         both sides)
     max_height_mm : only vertices at most this far above the nose tip (on the mean face); None: all
+    min_height_mm : only vertices at least this far above the nose tip (negative: below it); None: all
     """
 
     stride: int
@@ -44,6 +45,7 @@ class Level:
     iterations: int
     occluder_k: float = 0.0
     max_height_mm: float | None = None
+    min_height_mm: float | None = None
 
 
 @dataclass(frozen=True)
@@ -52,7 +54,11 @@ class GaussNewtonSchedule:
     default-model faces with and without hair (benchmarks/fit_methods.py)."""
 
     levels: tuple = (Level(4, 15.0, 6, occluder_k=3.0, max_height_mm=35.0),  # below the brows
-                     Level(1, 5.0, 5))
+                     Level(1, 5.0, 5),
+                     # Identity again from the face above the mouth only, which expressions
+                     # leave alone: real frames (kinect2-faces, expressions changing every frame)
+                     # 74 -> 82 % rank-1, no ok fit 20 mm off (was 3); see BENCHMARKS.md.
+                     Level(1, 5.0, 4, min_height_mm=-20.0))
     noise_mm: float = 1.5          # the sensor's noise: the unit in which residuals are weighed
     point_to_point_weight: float = 0.1
     max_normal_angle_deg: float = 60.0
@@ -113,6 +119,8 @@ def gauss_newton_fit(problem: FitProblem, start: Pose, schedule: GaussNewtonSche
         subset = np.arange(0, len(problem.crop), level.stride)
         if level.max_height_mm is not None:
             subset = subset[problem.mean[subset, 1] - tip_height <= level.max_height_mm]
+        if level.min_height_mm is not None:
+            subset = subset[problem.mean[subset, 1] - tip_height >= level.min_height_mm]
         mu = 1e-3
         system = None
         for step in range(level.iterations):

@@ -11,6 +11,12 @@ SEARCH_METHODS = METHODS[1:]
 DEFAULT_METHOD = "gauss-newton"
 
 
+def default_components(method: str) -> int:
+    """Shape components fitted unless told: 20 for Gauss-Newton (dense least squares handles
+    them in the same time), 10 for the searches (the thesis's; their cost grows with each)."""
+    return 20 if method == "gauss-newton" else 10
+
+
 @dataclass(frozen=True)
 class FitOptions:
     """Every choice a fit makes, with the thesis's defaults.
@@ -28,7 +34,9 @@ class FitOptions:
     landmarks_px : optional reference points {name: (u, v)} in the original scan's pixels
     landmark_weight : weight of the mean reference-point distance (mm) against the mean pixel
         error (mm), thesis eq. 7.2
-    prior_weight : Tikhonov weight on the coefficients (Gauss-Newton), in units of the sensor noise
+    prior_weight : Tikhonov weight on the coefficients (Gauss-Newton), in units of the sensor noise;
+        3 rather than 1: on real frames a person's coefficients varied more from frame to frame
+        than the model's population does (within-person variance 1-5 sigma^2 at 1, 0.6-1.9 at 3)
     seed : makes the search methods repeatable
     """
 
@@ -41,7 +49,7 @@ class FitOptions:
     miss_penalty_mm: float = 25.0
     landmarks_px: dict | None = None
     landmark_weight: float = 1.0
-    prior_weight: float = 1.0
+    prior_weight: float = 3.0
     seed: int = 0
 
 

@@ -1,9 +1,9 @@
-"""Recognition: the gallery store, the thesis's classifiers and open-set rejection."""
+"""Recognition: the gallery store, the thesis's classifiers and open-set identification."""
 from .classifiers import (CLASSIFIERS, DEFAULT_CLASSIFIER, MinimumDistanceClassifier, SVMClassifier,
-                          WeightedDistanceClassifier, make_classifier)
+                          WeightedDistanceClassifier, WhitenedDistanceClassifier, make_classifier)
 from .gallery import Gallery, default_path, file_sha256
-from .openset import DEFAULT_FRR, Match, calibrate_threshold, identify
+from .openset import DEFAULT_FRR, Identifier, Match
 
 __all__ = ["CLASSIFIERS", "DEFAULT_CLASSIFIER", "MinimumDistanceClassifier", "SVMClassifier",
-           "WeightedDistanceClassifier", "make_classifier", "Gallery", "default_path",
-           "file_sha256", "DEFAULT_FRR", "Match", "calibrate_threshold", "identify"]
+           "WeightedDistanceClassifier", "WhitenedDistanceClassifier", "make_classifier", "Gallery",
+           "default_path", "file_sha256", "DEFAULT_FRR", "Identifier", "Match"]

@@ -1,13 +1,22 @@
 """The thesis's classifiers as scikit-learn estimators over identity coefficients (in sigmas).
 
-- MinimumDistanceClassifier: nearest class mean (thesis 6.2.3 / 7.1).
+- MinimumDistanceClassifier: nearest person mean (thesis 6.2.3 / 7.1).
 - WeightedDistanceClassifier: the modified distance of thesis eq. 7.1, each coefficient weighted;
   weights "model" (1/variance of the model = 1, the coefficients being in sigmas) or "learned"
   (1 / pooled within-person variance from the enrolment).
+- WhitenedDistanceClassifier: nearest person mean in the space whitened by the pooled
+  within-person covariance (shrunk towards a multiple of the identity so that a handful of scans
+  is enough): eq. 7.1 with the full covariance, the metric of LDA. Its distance, in within-person
+  standard deviations, is also what the open-set gate measures (openset.py).
 - SVMClassifier: one-versus-all SVMs, winner takes all by decision value (thesis 7.3), with
   linear, quadratic or polynomial (cubic) kernels.
-`class_scores` (n, n_classes) is "higher is more like this person" for all three (negative distances for
-the distance classifiers), which is what the open-set threshold is set on.
+
+`class_scores` (n, n_classes) is "higher is more like this person" for all of them (negative
+distances for the distance classifiers). Every fit accepts `sample_weight` (the fits' quality).
+
+A trained classifier is plain data: `get_state()` gives JSON-ready parameters and numpy arrays,
+`classifier_from_state` rebuilds it; the SVMs' decision values are computed here from their
+support vectors, so nothing of scikit-learn's internals (and no pickle) is ever stored.
 """
 from __future__ import annotations
 
@@ -21,26 +30,76 @@ def _sklearn_decision(scores):
     return scores[:, 1] - scores[:, 0] if scores.shape[1] == 2 else scores
 
 
+def _codes(y):
+    from sklearn.utils.multiclass import check_classification_targets
+
+    check_classification_targets(y)
+    return np.unique(y, return_inverse=True)
+
+
+def _weighted(X, y, sample_weight):
+    """X, y and the weights, without the samples of weight 0 (a person may drop out)."""
+    if sample_weight is None:
+        return X, y, np.ones(len(X))
+    w = np.asarray(sample_weight, float)
+    if w.shape != (len(X),) or not np.isfinite(w).all() or (w < 0).any() or w.sum() <= 0:
+        raise ValueError("sample_weight must be finite and non-negative, one weight per sample, and "
+                         "the weights must not all be zero")
+    keep = w > 0
+    return X[keep], y[keep], w[keep]
+
+
+def within_person_covariance(X, codes, weights) -> np.ndarray:
+    """The pooled within-person covariance of X (people given by integer `codes`), weighted,
+    shrunk towards tr/k times the identity by the Ledoit-Wolf amount (so that it is well
+    conditioned with few scans per person). The identity when there is nothing to pool."""
+    k = X.shape[1]
+    means = np.stack([np.average(X[codes == c], axis=0, weights=weights[codes == c])
+                      for c in range(codes.max() + 1)])
+    residual = (X - means[codes]) * np.sqrt(weights / weights.mean())[:, None]
+    dof = len(X) - (codes.max() + 1)
+    if dof < 1:
+        return np.eye(k)
+    from sklearn.covariance import ledoit_wolf_shrinkage
+
+    cov = residual.T @ residual / dof
+    target = np.trace(cov) / k
+    if target <= 0:
+        return np.eye(k)
+    shrinkage = float(ledoit_wolf_shrinkage(residual, assume_centered=True)) if dof > 1 else 1.0
+    return (1 - shrinkage) * cov + shrinkage * target * np.eye(k)
+
+
 class _CentroidClassifier(ClassifierMixin, BaseEstimator):
-    def _weights(self, X, y):
-        return np.ones(X.shape[1])
+    """Nearest person mean under the distance ||T (x - mean)||, T from `_transform`."""
 
-    def fit(self, X, y):
-        from sklearn.utils.multiclass import check_classification_targets
+    _state_arrays = ("centroids_", "transform_", "counts_")
 
+    def _transform(self, X, codes, weights):
+        return np.eye(X.shape[1])
+
+    def fit(self, X, y, sample_weight=None):
         X, y = validate_data(self, X, y)
-        check_classification_targets(y)
-        self.classes_, codes = np.unique(y, return_inverse=True)
-        self.centroids_ = np.stack([X[codes == i].mean(axis=0) for i in range(len(self.classes_))])
-        self.weights_ = self._weights(X, codes)
+        X, y, w = _weighted(X, y, sample_weight)
+        self.classes_, codes = _codes(y)
+        self.centroids_ = np.stack([np.average(X[codes == i], axis=0, weights=w[codes == i])
+                                    for i in range(len(self.classes_))])
+        # effective number of scans per person (Kish): what the mean's own uncertainty depends on
+        self.counts_ = np.array([w[codes == i].sum() ** 2 / (w[codes == i] ** 2).sum()
+                                 for i in range(len(self.classes_))])
+        self.transform_ = self._transform(X, codes, w)
         return self
 
-    def class_scores(self, X):
-        """(n, n_classes): minus the (weighted) distance to each person's mean."""
+    def distances(self, X):
+        """(n, n_classes): the distance of each row to each person's mean."""
         check_is_fitted(self)
         X = validate_data(self, X, reset=False)
-        d = ((X[:, None, :] - self.centroids_[None]) ** 2 * self.weights_).sum(axis=2)
-        return -np.sqrt(d)
+        z = (X[:, None, :] - self.centroids_[None]) @ self.transform_.T
+        return np.sqrt((z ** 2).sum(axis=2))
+
+    def class_scores(self, X):
+        """(n, n_classes): minus the distance to each person's mean."""
+        return -self.distances(X)
 
     def decision_function(self, X):
         return _sklearn_decision(self.class_scores(X))
@@ -51,14 +110,14 @@ class _CentroidClassifier(ClassifierMixin, BaseEstimator):
 
 
 class MinimumDistanceClassifier(_CentroidClassifier):
-    """Nearest class mean in Euclidean distance (coefficients are in sigmas already)."""
+    """Nearest person mean in Euclidean distance (coefficients are in sigmas already)."""
 
     def __init__(self):
         pass
 
 
 class WeightedDistanceClassifier(_CentroidClassifier):
-    """Nearest class mean with per-coefficient weights (thesis eq. 7.1).
+    """Nearest person mean with per-coefficient weights (thesis eq. 7.1).
 
     weights : "learned" (default) = 1 / pooled within-person variance of each coefficient, so
         that coefficients a person cannot hold steady across scans count less; "model" = 1.
@@ -67,16 +126,28 @@ class WeightedDistanceClassifier(_CentroidClassifier):
     def __init__(self, *, weights: str = "learned"):
         self.weights = weights
 
-    def _weights(self, X, codes):
+    def _transform(self, X, codes, w):
         if self.weights == "model":
-            return np.ones(X.shape[1])
+            return np.eye(X.shape[1])
         if self.weights != "learned":
             raise ValueError(f"weights must be 'learned' or 'model', got {self.weights!r}")
-        residual = X - np.stack([X[codes == c].mean(axis=0) for c in range(codes.max() + 1)])[codes]
-        dof = max(len(X) - (codes.max() + 1), 1)
-        var = (residual ** 2).sum(axis=0) / dof
-        var = np.where(var > 0, var, np.median(var[var > 0]) if (var > 0).any() else 1.0)
-        return 1.0 / (var + 1e-3)
+        var = np.diag(within_person_covariance(X, codes, w))
+        return np.diag(1.0 / np.sqrt(var + 1e-6))
+
+
+class WhitenedDistanceClassifier(_CentroidClassifier):
+    """Nearest person mean in the space whitened by the pooled within-person covariance; the
+    distance is in within-person standard deviations per coefficient (about 1 for a scan of the
+    person, whatever the number of coefficients)."""
+
+    def __init__(self):
+        pass
+
+    def _transform(self, X, codes, w):
+        cov = within_person_covariance(X, codes, w)
+        values, vectors = np.linalg.eigh(cov)
+        values = np.maximum(values, 1e-9 * values.max())
+        return (vectors / np.sqrt(values)).T / np.sqrt(X.shape[1])
 
 
 KERNELS = {"linear": {"kernel": "linear"},
@@ -87,35 +158,59 @@ KERNELS = {"linear": {"kernel": "linear"},
 class SVMClassifier(ClassifierMixin, BaseEstimator):
     """One-versus-all SVMs, winner takes all by decision value (thesis 7.3)."""
 
+    _state_arrays = ("support_vectors_", "dual_coef_", "intercept_", "offsets_")
+
     def __init__(self, *, kernel: str = "polynomial", C: float = 10.0):
         self.kernel = kernel
         self.C = C
 
-    def fit(self, X, y):
-        from sklearn.multiclass import OneVsRestClassifier
+    def fit(self, X, y, sample_weight=None):
         from sklearn.svm import SVC
 
         if self.kernel not in KERNELS:
             raise ValueError(f"kernel must be one of {sorted(KERNELS)}, got {self.kernel!r}")
         X, y = validate_data(self, X, y)
-        self.classes_ = np.unique(y)
-        svc = SVC(C=self.C, gamma="scale", **KERNELS[self.kernel])
-        if len(self.classes_) == 1:
-            self.single_ = True
-            self.estimator_ = None
-            return self
-        self.single_ = False
-        self.estimator_ = OneVsRestClassifier(svc).fit(X, y)
+        X, y, w = _weighted(X, y, sample_weight)
+        self.classes_, codes = _codes(y)
+        variance = X.var()
+        self.gamma_ = 1.0 / (X.shape[1] * variance) if variance > 0 else 1.0  # gamma="scale"
+        vectors, duals, intercepts, offsets = [], [], [], [0]
+        if len(self.classes_) > 1:
+            for c in range(len(self.classes_)):
+                svc = SVC(C=self.C, gamma=self.gamma_, **KERNELS[self.kernel])
+                svc.fit(X, codes == c, sample_weight=w)
+                sign = 1.0 if svc.classes_[1] else -1.0  # decision > 0 means "this person"
+                vectors.append(svc.support_vectors_)
+                duals.append(sign * svc.dual_coef_[0])
+                intercepts.append(sign * svc.intercept_[0])
+                offsets.append(offsets[-1] + len(svc.support_vectors_))
+        else:  # one person: every probe is most like them; the open-set gate decides
+            vectors, duals, intercepts = [np.zeros((0, X.shape[1]))], [np.zeros(0)], [0.0]
+            offsets.append(0)
+        self.support_vectors_ = np.concatenate(vectors)
+        self.dual_coef_ = np.concatenate(duals)
+        self.intercept_ = np.asarray(intercepts, float)
+        self.offsets_ = np.asarray(offsets, np.int64)
         return self
+
+    def _kernel(self, X):
+        k = X @ self.support_vectors_.T
+        spec = KERNELS[self.kernel]
+        if spec["kernel"] == "linear":
+            return k
+        return (self.gamma_ * k + spec["coef0"]) ** spec["degree"]
 
     def class_scores(self, X):
         """(n, n_classes): each one-versus-all SVM's decision value."""
         check_is_fitted(self)
         X = validate_data(self, X, reset=False)
-        if self.single_:
+        if len(self.classes_) == 1:
             return np.zeros((len(X), 1))
-        scores = self.estimator_.decision_function(X)
-        return scores if scores.ndim == 2 else np.stack([-scores, scores], axis=1)
+        weighted = self._kernel(X) * self.dual_coef_
+        per_class = np.add.reduceat(weighted, self.offsets_[:-1], axis=1)
+        empty = self.offsets_[1:] == self.offsets_[:-1]  # reduceat repeats a column for those
+        per_class[:, empty] = 0.0
+        return per_class + self.intercept_
 
     def decision_function(self, X):
         return _sklearn_decision(self.class_scores(X))
@@ -128,11 +223,12 @@ class SVMClassifier(ClassifierMixin, BaseEstimator):
 CLASSIFIERS = {
     "min-distance": lambda: MinimumDistanceClassifier(),
     "weighted": lambda: WeightedDistanceClassifier(weights="learned"),
+    "whitened": lambda: WhitenedDistanceClassifier(),
     "svm-linear": lambda: SVMClassifier(kernel="linear"),
     "svm-quadratic": lambda: SVMClassifier(kernel="quadratic"),
     "svm": lambda: SVMClassifier(kernel="polynomial"),
 }
-DEFAULT_CLASSIFIER = "svm-linear"  # best in `pointface evaluate`: see BENCHMARKS.md
+DEFAULT_CLASSIFIER = "whitened"  # best in `pointface evaluate` on real people: see BENCHMARKS.md
 
 
 def make_classifier(name: str):
@@ -140,3 +236,42 @@ def make_classifier(name: str):
         return CLASSIFIERS[name]()
     except KeyError:
         raise ValueError(f"unknown classifier {name!r}; choose from {', '.join(CLASSIFIERS)}") from None
+
+
+def get_state(classifier) -> tuple[dict, dict]:
+    """(JSON-ready parameters, {name: numpy array}) that `classifier_from_state` rebuilds from."""
+    check_is_fitted(classifier)
+    params = {"type": type(classifier).__name__, "params": classifier.get_params(),
+              "classes": [str(c) for c in classifier.classes_],
+              "n_features_in": int(classifier.n_features_in_),
+              "gamma": float(getattr(classifier, "gamma_", 0.0))}
+    arrays = {name: np.asarray(getattr(classifier, name)) for name in classifier._state_arrays}
+    return params, arrays
+
+
+_TYPES = {cls.__name__: cls for cls in (MinimumDistanceClassifier, WeightedDistanceClassifier,
+                                        WhitenedDistanceClassifier, SVMClassifier)}
+
+
+def classifier_from_state(params: dict, arrays: dict):
+    """The classifier `get_state` described. ValueError when the state is not one it wrote."""
+    try:
+        cls = _TYPES[params["type"]]
+        clf = cls(**params["params"])
+        clf.classes_ = np.array(params["classes"], dtype=object).astype(str)
+        clf.n_features_in_ = int(params["n_features_in"])
+        if cls is SVMClassifier:
+            clf.gamma_ = float(params["gamma"])
+        for name in cls._state_arrays:
+            setattr(clf, name, np.asarray(arrays[name], dtype=np.int64 if name == "offsets_" else float))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"not a stored classifier ({exc})") from None
+    n, k = len(clf.classes_), clf.n_features_in_
+    shapes_ok = (clf.centroids_.shape == (n, k) and clf.transform_.shape == (k, k)
+                 and clf.counts_.shape == (n,)) if cls is not SVMClassifier else (
+        clf.support_vectors_.shape[1:] == (k,) and clf.offsets_.shape == (n + 1,)
+        and clf.intercept_.shape == (n,) and len(clf.dual_coef_) == len(clf.support_vectors_)
+        and clf.offsets_[-1] == len(clf.support_vectors_))
+    if not shapes_ok:
+        raise ValueError("not a stored classifier (array shapes do not match)")
+    return clf

@@ -1,16 +1,27 @@
 """The gallery: enrolled people and their fitted scans in a SQLite database.
 
-Writes are transactions (a failed enrolment leaves the gallery as it was); WAL and a busy
-timeout let two processes enrol at once; the model's fingerprint is stored so that a gallery
-fitted with one model refuses probes fitted with another; `schema_version` allows migrations.
-The trained classifier is cached in the database, keyed by the gallery's content, so that
-identification does not retrain on every probe.
+A gallery is data that people copy and share, so opening one never executes anything from it:
+fits are stored as JSON, the trained identifier as JSON parameters and numpy arrays (read with
+allow_pickle=False), and everything read back is validated. The file is marked as pointface's
+(`PRAGMA application_id`, `user_version`); a file that is not a pointface gallery is refused
+before anything is written to it. A new gallery is built in a temporary file and linked into
+place, so two processes creating it at once both end up with the same, complete gallery.
+
+Writes are transactions (a failed enrolment leaves the gallery as it was). Every enrol and
+remove bumps a generation counter in the same transaction and clears the cached identifiers;
+a cached identifier is used only when its key (generation, classifier, target false-rejection
+rate, format version) matches. Reading commands open the file read-only and work on galleries
+the user cannot write (they then train in memory). The gallery records the fitting settings of
+its first enrolment (model fingerprint, method, components, band, intrinsics source); fits made
+otherwise are refused, each mismatch one line.
 """
 from __future__ import annotations
 
 import datetime
+import io
 import json
-import pickle
+import math
+import os
 import sqlite3
 from pathlib import Path
 
@@ -18,7 +29,9 @@ import numpy as np
 
 from ..errors import GalleryError
 
-SCHEMA_VERSION = 1
+APPLICATION_ID = 0x50744663  # "PtFc"
+SCHEMA_VERSION = 2
+IDENTIFIER_FORMAT = 1  # bump when the stored identifier's layout changes: old caches retrain
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS people (
@@ -29,15 +42,18 @@ CREATE TABLE IF NOT EXISTS scans (
     path TEXT NOT NULL, sha256 TEXT NOT NULL,
     coefficients TEXT NOT NULL, pose TEXT NOT NULL, metrics TEXT NOT NULL,
     method TEXT NOT NULL, model_fingerprint TEXT NOT NULL, fitted_at TEXT NOT NULL,
+    expression TEXT NOT NULL DEFAULT '[]', quality REAL NOT NULL DEFAULT 1.0,
+    camera_source TEXT NOT NULL DEFAULT '',
     UNIQUE (person_id, sha256));
-CREATE TABLE IF NOT EXISTS classifiers (
-    name TEXT PRIMARY KEY, content TEXT NOT NULL, threshold REAL NOT NULL, blob BLOB NOT NULL);
+CREATE TABLE IF NOT EXISTS identifiers (
+    name TEXT PRIMARY KEY, key TEXT NOT NULL, params TEXT NOT NULL, arrays BLOB NOT NULL);
 """
+# The settings a gallery records at its first enrolment and checks every later fit against.
+SETTING_KEYS = ("model_path", "model_fingerprint", "method", "components", "band")
+BUSY_TIMEOUT_S = 30.0
 
 
 def default_path() -> Path:
-    import os
-
     import platformdirs
 
     env = os.environ.get("POINTFACE_DB")
@@ -54,41 +70,178 @@ def file_sha256(path) -> str:
     return h.hexdigest()
 
 
-class Gallery:
-    """A gallery database at `path` (created on first write)."""
+def printable(name: str) -> str:
+    """A stored name as it may be printed on one line: control characters (a newline would forge
+    a row of `gallery list`) escaped, everything else as given."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in name)
 
-    def __init__(self, path, *, create: bool = True):
-        self.path = Path(path)
-        if not create and not self.path.exists():
-            raise GalleryError(f"{self.path}: no gallery here yet (enrol someone first)")
+
+def _uri(path: Path, mode: str) -> str:
+    from urllib.parse import quote
+
+    return f"file:{quote(str(path.resolve()))}?mode={mode}"
+
+
+def _inspect(path: Path) -> str:
+    """What the existing file at `path` is, read without writing: "pointface", "legacy" (a
+    pointface 0.1 gallery), "empty" (a database without tables) or the reason it is none."""
+    try:
+        db = sqlite3.connect(_uri(path, "ro"), uri=True, timeout=BUSY_TIMEOUT_S)
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self.db = sqlite3.connect(self.path, timeout=30.0, isolation_level=None)
-            self.db.execute("PRAGMA busy_timeout = 30000")
-            self.db.execute("PRAGMA foreign_keys = ON")
-            self.db.execute("PRAGMA journal_mode = WAL")
-            with self._transaction():
-                # One statement at a time: executescript() would commit behind our back.
-                for statement in SCHEMA.split(";"):
-                    if statement.strip():
-                        self.db.execute(statement)
-                if self.meta("schema_version") is None:
-                    self._set_meta("schema_version", str(SCHEMA_VERSION))
+            app, = db.execute("PRAGMA application_id").fetchone()
+            tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            if app == APPLICATION_ID:
+                return "pointface"
+            if app != 0:
+                return f"another application's database (application_id {app:#x})"
+            if not tables:
+                return "empty"
+            if {"meta", "people", "scans"} <= tables:
+                row = db.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+                if row is not None and row[0] == "1":
+                    return "legacy"
+            return f"a database with other tables ({', '.join(sorted(tables)[:4])})"
+        finally:
+            db.close()
+    except sqlite3.DatabaseError as exc:
+        return f"not an SQLite database ({exc})"
+
+
+class Gallery:
+    """A gallery database at `path`.
+
+    create : make the gallery when there is none (reading commands pass False)
+    readonly : open without ever writing (identification against a gallery one cannot write)
+    """
+
+    def __init__(self, path, *, create: bool = True, readonly: bool = False):
+        self.path = Path(path)
+        self.readonly = readonly
+        if self.path.exists() and not self.path.is_file():
+            raise GalleryError(f"{self.path}: not a regular file")
+        if not self.path.exists():
+            if not create or readonly:
+                raise GalleryError(f"{self.path}: no gallery here yet (enrol someone first)")
+            self._create()
+        kind = _inspect(self.path)
+        if kind == "empty" and self.path.stat().st_size == 0 and create and not readonly:
+            kind = "new"
+        if kind not in ("pointface", "legacy", "new"):
+            raise GalleryError(f"{self.path}: not a pointface gallery ({kind}); nothing was written to it")
+        try:
+            self.db = self._connect()
+            if kind == "new":
+                self._initialise()
+            elif kind == "legacy" and not readonly:
+                self._migrate_legacy()
+            self._legacy = kind == "legacy" and readonly
+            version = self._user_version()
         except sqlite3.DatabaseError as exc:
-            raise GalleryError(f"{self.path}: not a pointface gallery ({exc})") from None
-        version = int(self.meta("schema_version"))
+            raise GalleryError(f"{self.path}: not a usable pointface gallery ({exc})") from None
         if version > SCHEMA_VERSION:
             raise GalleryError(f"{self.path}: gallery schema {version} is newer than this pointface "
                                f"({SCHEMA_VERSION}); upgrade pointface")
 
+    # ---- opening and creating ------------------------------------------------------------
+    def _connect(self):
+        if self.readonly:
+            try:
+                db = sqlite3.connect(_uri(self.path, "ro"), uri=True, timeout=BUSY_TIMEOUT_S,
+                                     isolation_level=None)
+                db.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()
+                return db
+            except sqlite3.OperationalError:
+                # a WAL gallery in a folder we cannot write: read the file as it is on disk
+                return sqlite3.connect(_uri(self.path, "ro") + "&immutable=1", uri=True,
+                                       isolation_level=None)
+        db = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_S, isolation_level=None)
+        db.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
+        db.execute("PRAGMA foreign_keys = ON")
+        return db
+
+    def _create(self):
+        """Build the empty gallery in a temporary file beside `path` and link it into place: a
+        concurrent creator either wins (and we open its gallery) or loses to us, never half."""
+        import tempfile
+
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".new", dir=self.path.parent)
+            os.close(fd)
+        except OSError as exc:
+            raise GalleryError(f"{self.path}: cannot create the gallery ({exc.strerror})") from None
+        try:
+            db = sqlite3.connect(tmp, isolation_level=None)
+            try:
+                self.db = db
+                self._initialise()
+                db.execute("PRAGMA journal_mode = WAL")  # lasts in the file: concurrent readers
+            finally:
+                db.close()
+            try:
+                os.link(tmp, self.path)
+            except FileExistsError:
+                pass  # another process created it first: open theirs
+            except OSError:  # a file system without hard links
+                if not self.path.exists():
+                    os.replace(tmp, self.path)
+        except (OSError, sqlite3.DatabaseError) as exc:
+            raise GalleryError(f"{self.path}: cannot create the gallery ({exc})") from None
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+
+    def _initialise(self):
+        with self._transaction():
+            for statement in SCHEMA.split(";"):  # one at a time: executescript() commits
+                if statement.strip():
+                    self.db.execute(statement)
+            self._set_meta("schema_version", str(SCHEMA_VERSION))
+            self._set_meta("generation", "0")
+            self.db.execute(f"PRAGMA application_id = {APPLICATION_ID}")
+            self.db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+
+    def _migrate_legacy(self):
+        """A pointface 0.1 gallery: its cached classifiers were pickles and are dropped unread;
+        the fits stay."""
+        with self._transaction():
+            self.db.execute("DROP TABLE IF EXISTS classifiers")
+            columns = {r[1] for r in self.db.execute("PRAGMA table_info(scans)")}
+            for name, spec in (("expression", "TEXT NOT NULL DEFAULT '[]'"),
+                               ("quality", "REAL NOT NULL DEFAULT 1.0"),
+                               ("camera_source", "TEXT NOT NULL DEFAULT ''")):
+                if name not in columns:
+                    self.db.execute(f"ALTER TABLE scans ADD COLUMN {name} {spec}")
+            for statement in SCHEMA.split(";"):
+                if statement.strip():
+                    self.db.execute(statement)
+            self._set_meta("schema_version", str(SCHEMA_VERSION))
+            if self.meta("generation") is None:
+                self._set_meta("generation", "0")
+            self.db.execute(f"PRAGMA application_id = {APPLICATION_ID}")
+            self.db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+
+    def _user_version(self) -> int:
+        if getattr(self, "_legacy", False):
+            return 1
+        return int(self.db.execute("PRAGMA user_version").fetchone()[0])
+
     def close(self):
         self.db.close()
 
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *_):
+        self.close()
+
     def _transaction(self):
-        db = self.db
+        db, readonly, path = self.db, self.readonly, self.path
 
         class _Tx:
             def __enter__(self):
+                if readonly:
+                    raise GalleryError(f"{path}: opened read-only")
                 db.execute("BEGIN IMMEDIATE")
 
             def __exit__(self, exc_type, *_):
@@ -106,54 +259,93 @@ class Gallery:
         self.db.execute("INSERT INTO meta(key, value) VALUES(?, ?) ON CONFLICT(key) DO UPDATE "
                         "SET value = excluded.value", (key, str(value)))
 
-    def settings(self) -> dict:
-        """Model and fitting settings the gallery was built with (empty for a new gallery)."""
-        raw = self.meta("settings")
-        return json.loads(raw) if raw else {}
+    def generation(self) -> int:
+        """A counter bumped by every change of the enrolled scans (never reused)."""
+        raw = self.meta("generation")
+        try:
+            return int(raw or 0)
+        except ValueError:
+            raise GalleryError(f"{self.path}: corrupt gallery (generation {raw!r})") from None
 
-    def check_model(self, fingerprint: str):
-        settings = self.settings()
-        if settings and settings["model_fingerprint"] != fingerprint:
-            raise GalleryError(f"{self.path}: the gallery was fitted with model "
-                               f"{settings['model_path']} ({settings['model_fingerprint']}), not "
-                               f"this one ({fingerprint}); pass --model {settings['model_path']}"
-                               + (" (galleries made before pointface 0.2 with the default model: "
-                                  "--model procedural)" if settings["model_path"] == "default" else ""))
+    def settings(self) -> dict:
+        """The fitting settings the gallery was built with (empty for a new gallery)."""
+        raw = self.meta("settings")
+        if not raw:
+            return {}
+        try:
+            settings = json.loads(raw)
+        except ValueError:
+            settings = None
+        if not isinstance(settings, dict) or not {"model_path", "model_fingerprint"} <= set(settings):
+            raise GalleryError(f"{self.path}: corrupt gallery (its settings are not readable)")
+        return settings
+
+    def check_settings(self, settings: dict):
+        """GalleryError (one line) unless fits made with `settings` compare with the stored ones."""
+        stored = self.settings()
+        if not stored:
+            return
+        if stored["model_fingerprint"] != settings.get("model_fingerprint"):
+            hint = (" (galleries made before pointface 0.2 with the default model: --model procedural)"
+                    if stored["model_path"] == "default" else "")
+            raise GalleryError(f"{self.path}: the gallery was fitted with model {stored['model_path']} "
+                               f"({stored['model_fingerprint']}), not {settings.get('model_path')} "
+                               f"({settings.get('model_fingerprint')}); pass --model "
+                               f"{stored['model_path']}{hint}")
+        for key, option in (("method", "--method"), ("components", "--components"), ("band", "--band/--near/--far")):
+            if key in stored and key in settings and stored[key] != settings[key]:
+                raise GalleryError(f"{self.path}: the gallery's fits were made with {key} "
+                                   f"{stored[key]}, not {settings[key]}; leave {option} out to use "
+                                   f"the gallery's")
 
     # ---- writing --------------------------------------------------------------------------
     def enrol(self, person: str, fits: list, settings: dict) -> tuple[int, list]:
         """Store fits under `person`, all or nothing. `fits` is a list of (path, file sha256,
-        FitResult); a file already stored for this person is skipped. Returns (added, duplicates)."""
+        FitResult); a file already stored for this person is skipped. Returns (added, duplicates).
+        Every fit must be ok and made with the gallery's settings (GalleryError otherwise)."""
+        from ..dataset import quality_weight
+
         if not person or not person.strip():
             raise GalleryError("a person needs a non-empty name")
+        self.check_settings(settings)
+        for path, _, result in fits:
+            problem = _unfit_reason(result, settings)
+            if problem:
+                raise GalleryError(f"{path}: not enrolled: {problem}")
         now = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
         added, duplicates = 0, []
         try:
             with self._transaction():
-                current = self.settings()
-                if current and current["model_fingerprint"] != settings["model_fingerprint"]:
-                    raise GalleryError(f"{self.path}: the gallery was fitted with model "
-                                       f"{current['model_path']}, not {settings['model_path']}")
-                if not current:
-                    self._set_meta("settings", json.dumps(settings))
+                if not self.settings():
+                    self._set_meta("settings", json.dumps({k: settings.get(k) for k in SETTING_KEYS}))
                 self.db.execute("INSERT OR IGNORE INTO people(name, created) VALUES(?, ?)", (person, now))
                 pid = self.db.execute("SELECT id FROM people WHERE name = ?", (person,)).fetchone()[0]
                 for path, sha, result in fits:
                     cur = self.db.execute(
                         "INSERT OR IGNORE INTO scans(person_id, path, sha256, coefficients, pose, "
-                        "metrics, method, model_fingerprint, fitted_at) VALUES(?,?,?,?,?,?,?,?,?)",
-                        (pid, str(path), sha, json.dumps(list(result.shape_coefficients)),
-                         json.dumps(result.pose.to_dict()), json.dumps(result.metrics),
-                         result.method, result.model_fingerprint, now))
+                        "metrics, method, model_fingerprint, fitted_at, expression, quality, "
+                        "camera_source) VALUES(?,?,?,?,?,?,?,?,?,?,?,?)",
+                        (pid, str(path), sha, json.dumps(list(map(float, result.shape_coefficients))),
+                         json.dumps(result.pose.to_dict()), result_json(result.metrics),
+                         result.method, result.model_fingerprint, now,
+                         json.dumps(list(map(float, result.expression_coefficients))),
+                         quality_weight(result), result.camera.get("source", "")))
                     if cur.rowcount:
                         added += 1
                     else:
                         duplicates.append(str(path))
                 if not self.db.execute("SELECT 1 FROM scans WHERE person_id = ?", (pid,)).fetchone():
                     self.db.execute("DELETE FROM people WHERE id = ?", (pid,))
+                if added:
+                    self._changed()
         except sqlite3.DatabaseError as exc:
             raise GalleryError(f"{self.path}: could not write the gallery ({exc})") from None
         return added, duplicates
+
+    def _changed(self):
+        """Inside the transaction of a change: a new generation, and no stale identifier."""
+        self._set_meta("generation", str(self.generation() + 1))
+        self.db.execute("DELETE FROM identifiers")
 
     def has_scan(self, person: str, sha: str) -> bool:
         return self.db.execute("SELECT 1 FROM scans JOIN people ON people.id = person_id "
@@ -163,9 +355,10 @@ class Gallery:
         with self._transaction():
             row = self.db.execute("SELECT id FROM people WHERE name = ?", (person,)).fetchone()
             if row is None:
-                raise GalleryError(f"{self.path}: no person {person!r} in the gallery")
+                raise GalleryError(f"{self.path}: no person {printable(person)!r} in the gallery")
             n = self.db.execute("DELETE FROM scans WHERE person_id = ?", (row[0],)).rowcount
             self.db.execute("DELETE FROM people WHERE id = ?", (row[0],))
+            self._changed()
         return n
 
     # ---- reading --------------------------------------------------------------------------
@@ -174,45 +367,124 @@ class Gallery:
                                "scans.person_id = people.id GROUP BY people.id ORDER BY name").fetchall()
 
     def scans(self, person: str | None = None) -> list[dict]:
-        query = ("SELECT name, path, sha256, coefficients, pose, metrics, method, fitted_at FROM scans "
-                 "JOIN people ON people.id = person_id")
+        extra = ", expression, quality, camera_source" if not self._legacy else ""
+        query = ("SELECT name, path, sha256, coefficients, pose, metrics, method, fitted_at"
+                 f"{extra} FROM scans JOIN people ON people.id = person_id")
         rows = self.db.execute(query + (" WHERE name = ?" if person else "") + " ORDER BY name, scans.id",
                                (person,) if person else ()).fetchall()
         if person and not rows:
-            raise GalleryError(f"{self.path}: no person {person!r} in the gallery")
-        return [{"person": r[0], "path": r[1], "sha256": r[2], "coefficients": json.loads(r[3]),
-                 "pose": json.loads(r[4]), "metrics": json.loads(r[5]), "method": r[6],
-                 "fitted_at": r[7]} for r in rows]
+            raise GalleryError(f"{self.path}: no person {printable(person)!r} in the gallery")
+        out = []
+        for r in rows:
+            where = f"{self.path}: corrupt gallery (scan {printable(r[1])!r} of {printable(r[0])!r}:"
+            out.append({"person": r[0], "path": r[1], "sha256": r[2],
+                        "coefficients": _numbers(r[3], f"{where} coefficients)"),
+                        "pose": _json_dict(r[4], f"{where} pose)"),
+                        "metrics": _json_dict(r[5], f"{where} metrics)"), "method": r[6],
+                        "fitted_at": r[7],
+                        "expression": _numbers(r[8], f"{where} expression)") if extra else [],
+                        "quality": _quality(r[9], f"{where} quality)") if extra else 1.0,
+                        "camera_source": r[10] if extra else ""})
+        return out
 
-    def samples(self) -> tuple[np.ndarray, np.ndarray]:
-        """Identity coefficients X (n, k) and person names y (n,) of every enrolled scan."""
-        rows = self.db.execute("SELECT name, coefficients FROM scans JOIN people ON "
-                               "people.id = person_id ORDER BY scans.id").fetchall()
+    def samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Identity coefficients X (n, k), person names y (n,) and quality weights w (n,) of
+        every enrolled scan."""
+        rows = self.scans()
         if not rows:
             raise GalleryError(f"{self.path}: the gallery is empty; enrol people first")
-        return np.array([json.loads(r[1]) for r in rows], float), np.array([r[0] for r in rows])
+        lengths = {len(r["coefficients"]) for r in rows}
+        if len(lengths) != 1 or 0 in lengths:
+            raise GalleryError(f"{self.path}: corrupt gallery (scans with {sorted(lengths)} coefficients)")
+        return (np.array([r["coefficients"] for r in rows], float), np.array([r["person"] for r in rows]),
+                np.array([r["quality"] for r in rows], float))
 
-    def content_key(self) -> str:
-        row = self.db.execute("SELECT COUNT(*), COALESCE(MAX(id), 0), COALESCE(SUM(id), 0) FROM scans").fetchone()
-        return f"{row[0]}:{row[1]}:{row[2]}"
+    def components(self) -> int:
+        """How many identity coefficients each enrolled fit has."""
+        settings = self.settings()
+        return int(settings.get("components") or self.samples()[0].shape[1])
 
-    # ---- the trained classifier, cached -----------------------------------------------------
-    def trained(self, name: str, target_frr: float):
-        """(classifier, threshold) for the current content, training and calibrating if needed."""
-        from .classifiers import make_classifier
-        from .openset import calibrate_threshold
+    # ---- the trained identifier, cached as plain data -------------------------------------------
+    def identifier(self, classifier: str, target_frr: float):
+        """The open-set Identifier for the current content, trained and calibrated when the cache
+        does not hold one for exactly this content (and stored, unless read-only)."""
+        import sklearn
 
-        key = f"{self.content_key()}:{target_frr}"
-        row = self.db.execute("SELECT content, threshold, blob FROM classifiers WHERE name = ?",
-                              (name,)).fetchone()
-        if row is not None and row[0] == key:
-            return pickle.loads(row[2]), row[1]
-        X, y = self.samples()
-        clf = make_classifier(name).fit(X, y)
-        threshold = calibrate_threshold(name, X, y, target_frr)
-        with self._transaction():
-            self.db.execute("INSERT INTO classifiers(name, content, threshold, blob) VALUES(?,?,?,?) "
-                            "ON CONFLICT(name) DO UPDATE SET content = excluded.content, "
-                            "threshold = excluded.threshold, blob = excluded.blob",
-                            (name, key, threshold, pickle.dumps(clf)))
-        return clf, threshold
+        from .. import __version__
+        from .openset import Identifier
+
+        key = json.dumps([self.generation(), classifier, float(target_frr), IDENTIFIER_FORMAT,
+                          __version__, sklearn.__version__])
+        if not self._legacy:
+            row = self.db.execute("SELECT key, params, arrays FROM identifiers WHERE name = ?",
+                                  (classifier,)).fetchone()
+            if row is not None and row[0] == key:
+                try:
+                    with np.load(io.BytesIO(row[2]), allow_pickle=False) as npz:
+                        arrays = {name: npz[name] for name in npz.files}
+                    return Identifier.from_state(json.loads(row[1]), arrays)
+                except (ValueError, OSError, KeyError, TypeError):
+                    pass  # a damaged cache is retrained, never a dead end
+        X, y, w = self.samples()
+        identifier = Identifier(classifier, target_frr).fit(X, y, sample_weight=w)
+        if not self.readonly:
+            params, arrays = identifier.get_state()
+            buffer = io.BytesIO()
+            np.savez(buffer, **arrays)
+            try:
+                with self._transaction():
+                    self.db.execute("INSERT INTO identifiers(name, key, params, arrays) VALUES(?,?,?,?) "
+                                    "ON CONFLICT(name) DO UPDATE SET key = excluded.key, "
+                                    "params = excluded.params, arrays = excluded.arrays",
+                                    (classifier, key, json.dumps(params), buffer.getvalue()))
+            except sqlite3.DatabaseError:
+                pass  # could not cache (e.g. the file is read-only): the identifier still works
+        return identifier
+
+
+def result_json(value) -> str:
+    """Strict JSON of a fit's metrics (NaN becomes null)."""
+    from ..fitting.result import finite
+
+    return json.dumps(finite(value), allow_nan=False)
+
+
+def _unfit_reason(result, settings) -> str | None:
+    """Why a FitResult cannot join a gallery with `settings`, or None."""
+    if not result.ok:
+        return f"the fit is not ok ({result.status})"
+    if result.model_fingerprint != settings.get("model_fingerprint"):
+        return "fitted with another model"
+    if settings.get("components") is not None and len(result.shape_coefficients) != settings["components"]:
+        return (f"{len(result.shape_coefficients)} coefficients, the gallery has "
+                f"{settings['components']}")
+    if not all(math.isfinite(a) for a in result.shape_coefficients):
+        return "coefficients that are not finite"
+    return None
+
+
+def _numbers(raw, where) -> list:
+    try:
+        values = json.loads(raw)
+        if isinstance(values, list) and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                            and math.isfinite(v) for v in values):
+            return [float(v) for v in values]
+    except (TypeError, ValueError):
+        pass
+    raise GalleryError(f"{where} not a list of numbers")
+
+
+def _json_dict(raw, where) -> dict:
+    try:
+        value = json.loads(raw)
+        if isinstance(value, dict):
+            return value
+    except (TypeError, ValueError):
+        pass
+    raise GalleryError(f"{where} not a JSON object")
+
+
+def _quality(raw, where) -> float:
+    if isinstance(raw, (int, float)) and math.isfinite(raw) and 0 < raw <= 1:
+        return float(raw)
+    raise GalleryError(f"{where} not a weight in (0, 1]")

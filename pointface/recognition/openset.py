@@ -1,61 +1,156 @@
-"""Open-set identification: the best match, or "unknown" when its score falls below a threshold
-calibrated on the enrolled scans by leave-one-out to a target false-rejection rate."""
+"""Open-set identification: a classifier names the most similar enrolled person, a gate accepts
+or rejects that claim.
+
+The gate is the same for every classifier, so that their answers are comparable: the probe's
+distance to the claimed person's mean in the space whitened by the pooled within-person
+covariance (WhitenedDistanceClassifier), in within-person standard deviations per coefficient
+and corrected for the uncertainty of a mean of few scans. A scan of the person lands near 1 in
+that unit whoever the person is and however many people are enrolled (one included); a stranger
+lands farther. The threshold is the (1 - target_frr) quantile of the enrolled scans' own
+leave-one-out distances, so that about `target_frr` of genuine probes are rejected.
+"""
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
 
-from .classifiers import make_classifier
+from .classifiers import (WhitenedDistanceClassifier, classifier_from_state, get_state,
+                          make_classifier)
 
 DEFAULT_FRR = 0.05
-MAX_LOO_SAMPLES = 300  # leave-one-out on a seeded subset beyond this: calibration stays quick
+# With fewer genuine leave-one-out distances than this the quantile is a guess: the threshold
+# is then no lower than the chi distribution's quantile for the same false-rejection rate.
+MIN_GENUINE_FOR_QUANTILE = 20
 
 
 @dataclass(frozen=True)
 class Match:
-    person: str | None      # None: unknown
-    score: float
-    best: str               # the best-scoring enrolled person, even when rejected
+    person: str | None       # None: unknown (rejected by the gate)
+    best: str                # the classifier's most similar enrolled person, even when rejected
+    score: float             # the classifier's score for `best` (higher is more similar)
+    distance: float          # the gate: distance to `best`'s mean, within-person sigmas
+    threshold: float         # the gate's limit for this answer
     runner_up: str | None
     runner_up_score: float | None
 
-
-def genuine_scores_loo(name: str, X: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Each enrolled scan scored against its own person by a classifier trained without it
-    (people with a single scan are skipped: without it they are not enrolled at all)."""
-    scores = []
-    order = np.arange(len(X))
-    if len(X) > MAX_LOO_SAMPLES:
-        order = np.random.default_rng(0).choice(len(X), MAX_LOO_SAMPLES, replace=False)
-    for i in order:
-        keep = np.arange(len(X)) != i
-        if (y[keep] == y[i]).sum() == 0:
-            continue
-        clf = make_classifier(name).fit(X[keep], y[keep])
-        column = int(np.flatnonzero(clf.classes_ == y[i])[0])
-        scores.append(clf.class_scores(X[i:i + 1])[0, column])
-    return np.asarray(scores)
+    def to_dict(self) -> dict:
+        return {"person": self.person, "best_match": self.best, "score": self.score,
+                "distance": self.distance, "threshold": self.threshold,
+                "runner_up": self.runner_up, "runner_up_score": self.runner_up_score}
 
 
-def calibrate_threshold(name: str, X: np.ndarray, y: np.ndarray, target_frr: float = DEFAULT_FRR) -> float:
-    """The score below which only `target_frr` of genuine (leave-one-out) scores fall."""
-    scores = genuine_scores_loo(name, X, y)
-    if scores.size == 0:
-        return float("-inf")  # nothing to calibrate on: accept every best match
-    return float(np.quantile(scores, target_frr))
+class Identifier:
+    """Open-set identification over identity coefficients.
+
+    classifier : a name from CLASSIFIERS; it decides who is most similar
+    target_frr : share of genuine probes the calibrated gate may reject
+    """
+
+    def __init__(self, classifier: str = "whitened", target_frr: float = DEFAULT_FRR):
+        self.classifier = classifier
+        self.target_frr = target_frr
+
+    def fit(self, X, y, sample_weight=None) -> "Identifier":
+        X = np.asarray(X, float)
+        y = np.asarray(y).astype(str)
+        self.classifier_ = make_classifier(self.classifier).fit(X, y, sample_weight=sample_weight)
+        self.gate_ = WhitenedDistanceClassifier().fit(X, y, sample_weight=sample_weight)
+        self.genuine_ = _genuine_distances(self.gate_, X, y, sample_weight)
+        self.threshold_ = calibrated_threshold(self.genuine_, X.shape[1], self.target_frr)
+        return self
+
+    @property
+    def classes_(self):
+        return self.classifier_.classes_
+
+    @property
+    def n_features_in_(self) -> int:
+        return int(self.classifier_.n_features_in_)
+
+    def gate_distances(self, X) -> np.ndarray:
+        """(n, n_classes): the gate's distance of each row to each person."""
+        return self.gate_.distances(np.atleast_2d(X)) / np.sqrt(1 + 1 / self.gate_.counts_)
+
+    def identify(self, X, threshold: float | None = None) -> list[Match]:
+        """The answer for each row of X: the best match, or unknown beyond the threshold."""
+        X = np.atleast_2d(np.asarray(X, float))
+        limit = self.threshold_ if threshold is None else float(threshold)
+        scores = self.classifier_.class_scores(X)
+        gate = self.gate_distances(X)
+        index = {c: i for i, c in enumerate(self.gate_.classes_)}
+        out = []
+        for row, distances in zip(scores, gate):
+            order = np.argsort(row)[::-1]
+            best = str(self.classes_[order[0]])
+            distance = float(distances[index[best]])
+            runner = order[1] if len(order) > 1 else None
+            out.append(Match(person=best if distance <= limit else None, best=best,
+                             score=float(row[order[0]]), distance=distance, threshold=limit,
+                             runner_up=None if runner is None else str(self.classes_[runner]),
+                             runner_up_score=None if runner is None else float(row[runner])))
+        return out
+
+    def identify_fused(self, X, sample_weight=None, threshold: float | None = None) -> Match:
+        """One answer for several fits of one probe (a short sequence): their quality-weighted
+        mean identity, judged like a single probe (no credit is taken for the frames being
+        several: frames of one sequence are not independent)."""
+        X = np.atleast_2d(np.asarray(X, float))
+        w = np.ones(len(X)) if sample_weight is None else np.asarray(sample_weight, float)
+        return self.identify(np.average(X, axis=0, weights=w)[None], threshold)[0]
+
+    # ---- plain-data state (the gallery caches it; no pickle) ----------------------------------
+    def get_state(self) -> tuple[dict, dict]:
+        clf_params, clf_arrays = get_state(self.classifier_)
+        gate_params, gate_arrays = get_state(self.gate_)
+        params = {"classifier": self.classifier, "target_frr": self.target_frr,
+                  "threshold": self.threshold_, "classifier_state": clf_params,
+                  "gate_state": gate_params}
+        arrays = {**{f"classifier.{k}": v for k, v in clf_arrays.items()},
+                  **{f"gate.{k}": v for k, v in gate_arrays.items()}, "genuine": self.genuine_}
+        return params, arrays
+
+    @classmethod
+    def from_state(cls, params: dict, arrays: dict) -> "Identifier":
+        try:
+            self = cls(params["classifier"], float(params["target_frr"]))
+            self.threshold_ = float(params["threshold"])
+            self.genuine_ = np.asarray(arrays["genuine"], float)
+            pick = lambda prefix: {k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)}
+            self.classifier_ = classifier_from_state(params["classifier_state"], pick("classifier."))
+            self.gate_ = classifier_from_state(params["gate_state"], pick("gate."))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"not a stored identifier ({exc})") from None
+        if list(self.gate_.classes_) != list(self.classifier_.classes_) or not np.isfinite(self.threshold_):
+            raise ValueError("not a stored identifier (inconsistent)")
+        return self
 
 
-def identify(classifier, X: np.ndarray, threshold: float) -> list[Match]:
-    """Best match per row of X, rejected as unknown below `threshold`."""
-    scores = classifier.class_scores(np.atleast_2d(X))
+def _genuine_distances(gate, X, y, sample_weight) -> np.ndarray:
+    """Each enrolled scan's gate distance to its own person's mean without it (people with one
+    scan have none), corrected like a probe's for the size of that mean."""
+    w = np.ones(len(X)) if sample_weight is None else np.asarray(sample_weight, float)
     out = []
-    for row in scores:
-        order = np.argsort(row)[::-1]
-        best = classifier.classes_[order[0]]
-        runner = classifier.classes_[order[1]] if len(order) > 1 else None
-        score = float(row[order[0]])
-        out.append(Match(person=str(best) if score >= threshold else None, score=score, best=str(best),
-                         runner_up=None if runner is None else str(runner),
-                         runner_up_score=None if runner is None else float(row[order[1]])))
-    return out
+    for name in gate.classes_:
+        rows = np.flatnonzero(y == name)
+        if len(rows) < 2:
+            continue
+        for i in rows:
+            others = rows[rows != i]
+            mean = np.average(X[others], axis=0, weights=w[others])
+            n_eff = w[others].sum() ** 2 / (w[others] ** 2).sum()
+            d = np.linalg.norm((X[i] - mean) @ gate.transform_.T)
+            out.append(d / np.sqrt(1 + 1 / n_eff))
+    return np.asarray(out)
+
+
+def calibrated_threshold(genuine: np.ndarray, k: int, target_frr: float) -> float:
+    """The gate distance beyond which about `target_frr` of genuine probes fall: the quantile of
+    the leave-one-out distances, and with few of them no lower than the chi distribution's
+    (k degrees of freedom, in the per-coefficient unit)."""
+    from scipy.stats import chi2
+
+    theoretical = float(np.sqrt(chi2.ppf(1 - target_frr, k) / k))
+    if len(genuine) < MIN_GENUINE_FOR_QUANTILE:
+        return max(theoretical, float(np.max(genuine)) if len(genuine) else theoretical)
+    return float(np.quantile(genuine, 1 - target_frr))

@@ -1,0 +1,133 @@
+"""Datasets of many scans: the `person/frame.png` folder layout, and fits as one table row each.
+
+A fit table (pandas DataFrame; CSV on disk) holds per scan: the file, the person, the status and
+reasons, the quality weight, the identity coefficients a1..aN, the expression coefficients
+e1..eM, the pose, the main checks and timings. It is plain data: reading one back executes
+nothing, and recognition can be re-run on it without fitting again.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+SCAN_SUFFIXES = (".png", ".npy")
+
+
+def person_frames(folder) -> list[tuple[str, Path]]:
+    """(person, scan path) for every scan in `folder/person/…`, people and frames sorted by name
+    (frames in natural order: 2.png before 10.png)."""
+    import re
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(f"{folder}: not a folder of person/frame scans")
+
+    def natural(p: Path):
+        return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", p.name)]
+
+    out = []
+    for person in sorted(d for d in folder.iterdir() if d.is_dir() and not d.name.startswith(".")):
+        frames = sorted((f for f in person.iterdir() if f.suffix.lower() in SCAN_SUFFIXES
+                         and f.is_file()), key=natural)
+        out.extend((person.name, f) for f in frames)
+    if not out:
+        raise InputError(f"{folder}: no person/frame scans ({', '.join(SCAN_SUFFIXES)}) in it")
+    return out
+
+
+def quality_weight(result) -> float:
+    """How much a fit counts in recognition, in (0, 1]: the share of the face's vertices that
+    met the scan within the inlier distance, times a factor falling with the robust residual
+    (1 at 0 mm, 1/2 at 2 mm). A fit that is not ok counts 0."""
+    if not result.ok:
+        return 0.0
+    inliers = float(result.checks.get("inlier_share", 1.0))
+    residual = float(result.checks.get("robust_residual_mm", 0.0))
+    return float(np.clip(inliers / (1.0 + (residual / 2.0) ** 2), 1e-3, 1.0))
+
+
+def fit_row(result, *, person: str | None = None, error: str | None = None, scan: str = "") -> dict:
+    """One table row for a FitResult (or for a scan that could not be read: `error`)."""
+    row = {"scan": scan or (result.scan if result is not None else ""), "person": person}
+    if result is None:
+        return {**row, "status": "error", "reasons": error or "", "quality": 0.0}
+    row.update({"status": result.status, "reasons": "; ".join(result.reasons),
+                "quality": quality_weight(result), "method": result.method,
+                "model_fingerprint": result.model_fingerprint,
+                "camera_source": result.camera.get("source", "")})
+    if result.ok:
+        row.update({f"a{i + 1}": float(a) for i, a in enumerate(result.shape_coefficients)})
+        row.update({f"e{i + 1}": float(e) for i, e in enumerate(result.expression_coefficients)})
+        row.update({f"rotation_{a}_deg": float(v) for a, v in zip("xyz", result.pose.rotation_deg)})
+        row.update({f"translation_{a}_mm": float(v) for a, v in zip("xyz", result.pose.translation_mm)})
+        row["scale"] = float(result.pose.scale)
+        for key in ("rmse_mm", "coverage", "relative_error_percent"):
+            row[key] = float(result.metrics.get(key, np.nan))
+    for key in ("inlier_share", "robust_residual_mm"):
+        if key in result.checks:
+            row[key] = float(result.checks[key])
+    row.update({k: float(v) for k, v in result.timings.items()})
+    return row
+
+
+def coefficient_matrix(table, prefix: str = "a") -> np.ndarray:
+    """The (n, k) block of columns a1..ak (or e1..ek) of a fit table."""
+    columns = sorted((c for c in table.columns if c.startswith(prefix) and c[len(prefix):].isdigit()),
+                     key=lambda c: int(c[len(prefix):]))
+    return table[columns].to_numpy(float)
+
+
+def read_fit_table(path):
+    """A fit table written by `write_fit_table` (CSV)."""
+    import pandas as pd
+
+    path = Path(path)
+    try:
+        table = pd.read_csv(path)
+    except FileNotFoundError:
+        raise InputError(f"{path}: fit table not found") from None
+    except (OSError, ValueError, pd.errors.ParserError) as exc:
+        raise InputError(f"{path}: not a readable fit table ({exc})") from None
+    missing = {"scan", "person", "status", "quality"} - set(table.columns)
+    if missing:
+        raise InputError(f"{path}: not a pointface fit table (no column {', '.join(sorted(missing))})")
+    return table
+
+
+def write_fit_table(table, path) -> None:
+    """Write a fit table as CSV, atomically (a temporary file in the same folder, renamed)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.part{path.suffix}")
+    table.to_csv(tmp, index=False)
+    tmp.replace(path)
+
+
+def table_settings(table) -> dict:
+    """What the fits of a table have in common, as JSON-ready values."""
+    ok = table[table.status == "ok"]
+    return json.loads(json.dumps({
+        "methods": sorted(ok.method.dropna().unique().tolist()) if "method" in ok else [],
+        "models": sorted(ok.model_fingerprint.dropna().unique().tolist()) if "model_fingerprint" in ok else [],
+        "components": int(coefficient_matrix(ok).shape[1]) if len(ok) else 0}))
+
+
+def fit_dataset(pairs, model_path="default", options=None, *, intrinsics_spec=None,
+                preprocessing=None, workers: int = 1, on_done=None):
+    """Fit every (person, path) of `pairs` (see `person_frames`); one fit-table row each, in order.
+    A scan that cannot be read is a row with status "error", not an exception."""
+    import pandas as pd
+
+    from .depth import Preprocessing
+    from .fitting import FitOptions
+    from .pipeline import fit_many
+
+    pairs = list(pairs)
+    results = fit_many([p for _, p in pairs], model_path, options or FitOptions(components=20),
+                       intrinsics_spec=intrinsics_spec, preprocessing=preprocessing or Preprocessing(),
+                       workers=workers, on_done=on_done)
+    return pd.DataFrame([fit_row(result, person=person, error=error, scan=str(path))
+                         for (person, _), (path, result, error) in zip(pairs, results)])

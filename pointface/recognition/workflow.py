@@ -1,0 +1,178 @@
+"""Enrol files, identify files, evaluate a folder of people: the recognition workflows, for the
+CLI and for scripts alike (the CLI only parses options and prints what these return).
+
+Every fit goes through `pipeline.fit_many` with the gallery's own settings (model, method,
+components, band, intrinsics option), so that enrolled and probe fits compare.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import GalleryError
+from .gallery import Gallery, file_sha256
+from .openset import DEFAULT_FRR, Match
+
+
+@dataclass(frozen=True)
+class Acquisition:
+    """How scans are fitted for a gallery: what it records at its first enrolment and checks
+    every later fit against. None: the gallery's own value (or the default for a new one)."""
+
+    model_path: str | None = None
+    method: str | None = None
+    components: int | None = None
+    near_mm: float | None = None
+    far_mm: float | None = None
+    roi: tuple | None = None
+    median_px: int = 0
+    intrinsics: str | None = None
+    seed: int = 0
+
+    def resolved(self, gallery: Gallery):
+        """(model path, FitOptions, Preprocessing, settings dict) with the gallery's stored
+        settings filling what was not given."""
+        from ..depth import Preprocessing
+        from ..fitting import DEFAULT_METHOD, FitOptions, default_components
+
+        stored = gallery.settings()
+        model_path = self.model_path or stored.get("model_path") or "default"
+        method = self.method or stored.get("method") or DEFAULT_METHOD
+        components = (self.components if self.components is not None
+                      else stored.get("components") or default_components(method))
+        near, far = self.near_mm, self.far_mm
+        if near is None and far is None and isinstance(stored.get("band"), list):
+            near, far = stored["band"]
+        options = FitOptions(method=method, components=components, seed=self.seed)
+        preprocessing = Preprocessing(near_mm=near, far_mm=far, roi=self.roi, median_px=self.median_px)
+        band = "auto" if near is None and far is None else [near, far]
+        intrinsics = self.intrinsics or stored.get("intrinsics") or None
+        settings = {"model_path": str(model_path), "method": method, "components": int(components),
+                    "band": band, "intrinsics": intrinsics or "auto"}
+        return model_path, options, preprocessing, settings, intrinsics
+
+
+@dataclass
+class EnrolReport:
+    person: str
+    added: int = 0
+    duplicates: list = field(default_factory=list)   # already enrolled for this person
+    skipped: list = field(default_factory=list)      # (path, reason): unreadable
+    refused: list = field(default_factory=list)      # (path, reason): no plausible face
+
+
+@dataclass(frozen=True)
+class ProbeAnswer:
+    scan: str                  # one file, or several joined by ", " when fused
+    match: Match | None        # None: no plausible face (or nothing readable)
+    status: str                # the fit's status ("ok", "no-face", "implausible") or "error"
+    reasons: tuple = ()
+    fits: tuple = ()           # the FitResults behind the answer
+
+    @property
+    def person(self) -> str | None:
+        return self.match.person if self.match else None
+
+    def to_dict(self) -> dict:
+        out = {"scan": self.scan, "person": self.person, "status": self.status,
+               "reasons": list(self.reasons)}
+        if self.match:
+            out.update(self.match.to_dict())
+        out["fits"] = [f.to_dict() for f in self.fits]
+        return out
+
+
+def _model_and_settings(gallery, acquisition):
+    from ..models import load_model
+
+    model_path, options, preprocessing, settings, intrinsics = acquisition.resolved(gallery)
+    model = load_model(model_path)
+    settings["model_fingerprint"] = model.fingerprint
+    gallery.check_settings(settings)
+    return model_path, options, preprocessing, settings, intrinsics
+
+
+def enrol_files(gallery: Gallery, person: str, paths, acquisition: Acquisition = Acquisition(), *,
+                workers: int = 1, on_done=None) -> EnrolReport:
+    """Fit each file and store the plausible fits under `person`, all in one transaction.
+    Unreadable files are skipped and scans without a plausible face refused (both reported);
+    files already enrolled for the person are not fitted again."""
+    from ..pipeline import fit_many
+
+    if not person or not person.strip():
+        raise GalleryError("a person needs a non-empty name")
+    model_path, options, preprocessing, settings, intrinsics = _model_and_settings(gallery, acquisition)
+    report = EnrolReport(person)
+    todo, shas = [], {}
+    for path in map(Path, paths):
+        if not path.is_file():
+            report.skipped.append((str(path), "file not found" if not path.exists() else "not a regular file"))
+            continue
+        sha = file_sha256(path)
+        if gallery.has_scan(person, sha) or sha in shas.values():
+            report.duplicates.append(str(path))
+            continue
+        shas[str(path)] = sha
+        todo.append(path)
+    good = []
+    for path, result, error in fit_many(todo, model_path, options, intrinsics_spec=intrinsics,
+                                        preprocessing=preprocessing, workers=workers, on_done=on_done):
+        if error:
+            report.skipped.append((path, error))
+        elif not result.ok:
+            from ..fitting.result import describe_failure
+
+            report.refused.append((path, describe_failure(result)))
+        else:
+            good.append((path, shas[path], result))
+    if good:
+        added, duplicates = gallery.enrol(person, good, settings)
+        report.added += added
+        report.duplicates += duplicates
+    return report
+
+
+def identify_files(gallery: Gallery, paths, acquisition: Acquisition = Acquisition(), *,
+                   classifier: str | None = None, threshold: float | None = None,
+                   target_frr: float = DEFAULT_FRR, fuse: bool = False, workers: int = 1,
+                   on_done=None) -> list[ProbeAnswer]:
+    """Fit each probe with the gallery's settings and identify it (or, with `fuse`, answer once
+    for all of them: a short sequence of one person, fused by quality). A probe without a
+    plausible face answers "no face", never a person."""
+    from ..dataset import quality_weight
+    from ..fitting.result import describe_failure
+    from ..pipeline import fit_many
+    from .classifiers import DEFAULT_CLASSIFIER
+
+    if not gallery.people():
+        raise GalleryError(f"{gallery.path}: the gallery is empty; enrol people first")
+    model_path, options, preprocessing, settings, intrinsics = _model_and_settings(gallery, acquisition)
+    identifier = gallery.identifier(classifier or DEFAULT_CLASSIFIER, target_frr)
+    if identifier.n_features_in_ != options.components:
+        raise GalleryError(f"{gallery.path}: the gallery's fits have {identifier.n_features_in_} "
+                           f"coefficients, not {options.components}")
+    results = fit_many(list(map(str, paths)), model_path, options, intrinsics_spec=intrinsics,
+                       preprocessing=preprocessing, workers=workers, on_done=on_done)
+    answers = []
+    good = []
+    for path, result, error in results:
+        if error:
+            answers.append(ProbeAnswer(path, None, "error", (error,)))
+        elif not result.ok:
+            answers.append(ProbeAnswer(path, None, result.status, (describe_failure(result),), (result,)))
+        else:
+            good.append((path, result))
+    if fuse:
+        if not good:
+            return answers
+        X = np.array([r.shape_coefficients for _, r in good], float)
+        w = np.array([quality_weight(r) for _, r in good])
+        match = identifier.identify_fused(X, w, threshold)
+        return [ProbeAnswer(", ".join(p for p, _ in good), match, "ok", (),
+                            tuple(r for _, r in good))] + answers
+    matches = identifier.identify(np.array([r.shape_coefficients for _, r in good], float), threshold) if good else []
+    by_path = {p: ProbeAnswer(p, m, "ok", (), (r,)) for (p, r), m in zip(good, matches)}
+    failed = {a.scan: a for a in answers}
+    return [by_path.get(str(p)) or failed[str(p)] for p, _, _ in results]
