@@ -1,7 +1,7 @@
 """Pinhole camera intrinsics (OpenCV frame: x right, y down, z forward), presets, (back-)projection."""
 from __future__ import annotations
 
-import json
+import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -57,19 +57,24 @@ def parse_intrinsics(text: str) -> Intrinsics:
 
 def load_intrinsics_json(path: Path) -> Intrinsics:
     """Read {"fx", "fy", "cx", "cy", optional "width", "height"} from a JSON file."""
-    try:
-        data = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: intrinsics file not found") from None
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{path}: not a readable JSON intrinsics file ({exc})") from None
+    from .safeio import read_json
+
+    data = read_json(path, "intrinsics file")
     if not isinstance(data, dict):
         raise InputError(f"{path}: expected a JSON object with fx, fy, cx, cy")
     try:
         values = {k: float(data[k]) for k in ("fx", "fy", "cx", "cy")}
     except (KeyError, TypeError, ValueError):
         raise InputError(f"{path}: needs numeric fx, fy, cx, cy") from None
-    size = {k: int(data[k]) for k in ("width", "height") if data.get(k) is not None}
+    size = {}
+    for k in ("width", "height"):
+        value = data.get(k)
+        if value is None:
+            continue
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value) \
+                or not 0 < value <= 100_000:
+            raise InputError(f"{path}: {k} must be a positive whole number of pixels, not {value!r}")
+        size[k] = int(value)
     return _checked(Intrinsics(**values, **size), str(path))
 
 
@@ -84,7 +89,7 @@ def resolve_intrinsics(option: str | None, scan_path: Path | None) -> tuple[Intr
     they came from ("--intrinsics kinect-v2", "sidecar scan.intrinsics.json", "preset kinect-v1")."""
     if option:
         return parse_intrinsics(option), f"--intrinsics {option}"
-    if scan_path is not None and sidecar_path(scan_path).exists():
+    if scan_path is not None and os.path.isfile(sidecar_path(scan_path)):  # False on any OSError
         return load_intrinsics_json(sidecar_path(scan_path)), f"sidecar {sidecar_path(scan_path)}"
     return KINECT_V1, "preset kinect-v1 (default)"
 

@@ -145,13 +145,6 @@ def _write_json(path, data) -> None:
     tmp.replace(path)
 
 
-def _check_writable(*paths):
-    for p in paths:
-        if p is not None and not Path(p).resolve().parent.is_dir():
-            from .errors import InputError
-            raise InputError(f"{p}: the folder to write into does not exist")
-
-
 # ---- the command group --------------------------------------------------------------------------
 
 @click.group(cls=PointfaceGroup, context_settings=CONTEXT)
@@ -228,7 +221,11 @@ def fit(scan, model_path, intrinsics, method, components, near, far, band, roi, 
     from .models import load_model
     from .pipeline import fit_file, load_landmarks
 
-    _check_writable(json_path if str(json_path) != "-" else None, mesh, plot)
+    from .outputs import FIGURE, JSON, MESH, OutputPlan
+    from .safeio import regular_file
+
+    outputs = OutputPlan(json=(json_path, JSON), mesh=(mesh, MESH), plot=(plot, FIGURE))
+    regular_file(scan, "depth map file")
     k, k_source = resolve_intrinsics(intrinsics, scan)
     model = load_model(model_path)
     points = load_landmarks(landmarks) if landmarks else None
@@ -248,24 +245,25 @@ def fit(scan, model_path, intrinsics, method, components, near, far, band, roi, 
 
     result = replace(result, timings={**result.timings, "total_s": time.perf_counter() - start})
     if result.ok or keep_failed:
-        if mesh and face is not None:
-            from .fitting import fitted_mesh
-            from .mesh import write_ply
+        with outputs:
+            fitted = face is not None and bool(result.metrics)
+            if "mesh" in outputs and fitted:
+                from .fitting import fitted_mesh
+                from .mesh import write_ply
 
-            write_ply(mesh, *fitted_mesh(result, model))
-        if plot and face is not None:
-            from .fitting import fitted_depth
-            from .plots import fit_figure
+                write_ply(outputs["mesh"], *fitted_mesh(result, model))
+            if "plot" in outputs and fitted:
+                from .fitting import fitted_depth
+                from .plots import fit_figure
 
-            m = result.metrics
-            fit_figure(face.depth_mm, fitted_depth(face, model, result), plot,
-                       title=f"{Path(scan).name}: {result.method}, delta_r "
-                             f"{m['relative_error_percent']:.2f} %, RMSE {m['rmse_mm']:.2f} mm")
-        if json_path:
-            if str(json_path) == "-":
-                click.echo(json.dumps(finite(result.to_dict()), indent=2, allow_nan=False))
-            else:
-                _write_json(json_path, result.to_dict())
+                m = result.metrics
+                fit_figure(face.depth_mm, fitted_depth(face, model, result), outputs["plot"],
+                           title=f"{Path(scan).name}: {result.method}, delta_r "
+                                 f"{m['relative_error_percent']:.2f} %, RMSE {m['rmse_mm']:.2f} mm")
+            if "json" in outputs:
+                _write_json(outputs["json"], result.to_dict())
+        if json_path is not None and str(json_path) == "-":
+            click.echo(json.dumps(finite(result.to_dict()), indent=2, allow_nan=False))
     if not quiet and str(json_path) != "-":
         _print_fit(result)
     result.raise_for_status()
@@ -310,6 +308,9 @@ def _print_fit(result):
                    "the fit, still counted in delta_r")
 
 
+MAX_SYNTH_SIGMA = 10.0  # beyond this a "face" is not one (and 1e308 overflows the renderer)
+
+
 @cli.command(context_settings=CONTEXT)
 @click.argument("output", type=click.Path(dir_okay=False, path_type=Path))
 @_model_option
@@ -344,9 +345,13 @@ def synth(output, model_path, seed, coefficients, hair_mm, clean, intrinsics):
     from .models import load_model
     from .synth import SensorModel, synthesize
 
+    from .outputs import DEPTH_PNG, JSON, OutputPlan
+
     if output.suffix.lower() != ".png":
         raise InputError(f"{output}: synth writes 16-bit PNG; give a .png name")
-    _check_writable(output)
+    truth_path = output.with_name(output.stem + ".truth.json")
+    outputs = OutputPlan(output=(output, DEPTH_PNG), truth=(truth_path, JSON),
+                         sidecar=(sidecar_path(output), JSON))
     k = parse_intrinsics(intrinsics) if intrinsics else KINECT_V1
     if k.width is None or k.height is None:
         from dataclasses import replace
@@ -358,19 +363,20 @@ def synth(output, model_path, seed, coefficients, hair_mm, clean, intrinsics):
             given = [float(c) for c in coefficients.split(",")]
         except ValueError:
             raise click.BadParameter("expected comma-separated numbers", param_hint="--coefficients")
+        if not all(np.isfinite(given)) or max(map(abs, given)) > MAX_SYNTH_SIGMA:
+            raise click.BadParameter(f"coefficients must be finite numbers within "
+                                     f"+-{MAX_SYNTH_SIGMA:g} sigma", param_hint="--coefficients")
         alpha = np.zeros(model.n_components)
         alpha[:len(given)] = given[:model.n_components]
     sensor = SensorModel(noise=not clean, quantise=not clean, holes=not clean)
     scan, truth = synthesize(model, rng=np.random.default_rng(seed), coefficients=alpha,
                              intrinsics=k, hair_mm=hair_mm, sensor=sensor)
     truth["seed"] = seed
-    truth_path = output.with_name(output.stem + ".truth.json")
-    tmp = output.with_name(output.stem + ".part.png")
-    Image.fromarray(scan).save(tmp)
-    tmp.replace(output)
-    _write_json(truth_path, truth)
-    if k != KINECT_V1:
-        _write_json(sidecar_path(output), k.to_dict())
+    with outputs:
+        Image.fromarray(scan).save(outputs["output"])
+        _write_json(outputs["truth"], truth)
+        if k != KINECT_V1:
+            _write_json(outputs["sidecar"], k.to_dict())
     p = truth["pose"]
     click.echo(f"wrote {output} and {truth_path.name}: {model.name}, rotation "
                f"({', '.join(f'{a:+.1f}' for a in p['rotation_deg'])}) deg, nose tip at "
@@ -550,7 +556,9 @@ def identify(probes, db_path, model_path, intrinsics, method, components, near, 
     from .recognition.gallery import printable
     from .recognition.workflow import identify_files
 
-    _check_writable(json_path if str(json_path) != "-" else None)
+    from .outputs import JSON, OutputPlan
+
+    outputs = OutputPlan(json=(json_path, JSON))
     gallery = _open_gallery(db_path, readonly=None)
     bar = _bar(len(probes), "identify", quiet)
     try:
@@ -583,7 +591,8 @@ def identify(probes, db_path, model_path, intrinsics, method, components, near, 
 
             click.echo(json.dumps(finite(readable), indent=2, allow_nan=False))
         else:
-            _write_json(json_path, readable)
+            with outputs:
+                _write_json(outputs["json"], readable)
     if not any(a.match is not None for a in answers):  # nobody could be identified
         sys.exit(EXIT_FIT_FAILED if readable else EXIT_BAD_INPUT)
 
@@ -662,9 +671,9 @@ def gallery_export(output, db_path):
     """Write every enrolled scan as a CSV row: person, file, quality, pose, coefficients a1..aN."""
     import pandas as pd
 
-    from .dataset import write_fit_table
+    from .outputs import TABLE, OutputPlan
 
-    _check_writable(output)
+    outputs = OutputPlan(output=(output, TABLE))
     rows = _open_gallery(db_path).scans()
     table = pd.DataFrame([{"person": r["person"], "scan": r["path"], "sha256": r["sha256"],
                            "status": "ok", "quality": r["quality"], "method": r["method"],
@@ -672,7 +681,8 @@ def gallery_export(output, db_path):
                            **{f"rotation_{a}_deg": v for a, v in zip("xyz", r["pose"]["rotation_deg"])},
                            **{f"a{i + 1}": c for i, c in enumerate(r["coefficients"])},
                            **{f"e{i + 1}": c for i, c in enumerate(r["expression"])}} for r in rows])
-    write_fit_table(table, output)
+    with outputs:
+        table.to_csv(outputs["output"], index=False)
     click.echo(f"wrote {len(table)} scan(s) to {output}")
 
 
@@ -724,13 +734,17 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
       pointface evaluate --people 9 --scans 12
       pointface evaluate --model ICT-FaceKit/FaceXModel --hair-mm 8 --csv eval
     """
-    from .dataset import fit_dataset, person_frames, read_fit_table, write_fit_table
+    from .dataset import fit_dataset, person_frames, read_fit_table
     from .evaluation import fit_people, open_set_protocol
 
-    _check_writable(plot, f"{csv_prefix}_summary.csv" if csv_prefix else None,
-                    fits_path if fits_path is not None and not fits_path.exists() else None)
+    from .outputs import FIGURE, TABLE, OutputPlan
+
+    reuse = fits_path is not None and fits_path.exists()
+    outputs = OutputPlan(plot=(plot, FIGURE), fits=(None if reuse else fits_path, TABLE),
+                         summary=(f"{csv_prefix}_summary.csv" if csv_prefix else None, TABLE),
+                         scores=(f"{csv_prefix}_scores.csv" if csv_prefix else None, TABLE))
     settings = _fit_settings(method, components, seed)
-    if fits_path is not None and fits_path.exists():
+    if reuse:
         fits = read_fit_table(fits_path)
     else:
         pairs = person_frames(folder) if folder else None
@@ -747,8 +761,6 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
         finally:
             if bar:
                 bar.close()
-        if fits_path is not None:
-            write_fit_table(fits, fits_path)
     summary, scores = open_set_protocol(fits, enrolled=enrolled)
     if summary.empty:
         raise PointfaceError("no person has a well-fitted frame to enrol; nothing to evaluate")
@@ -764,14 +776,17 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
             if col not in ("classifier", "known_probes", "stranger_probes"):
                 shown[col] = (100 * shown[col]).map(lambda v: f"{v:.1f} %")
         click.echo(shown.to_string(index=False))
-    if csv_prefix:
-        summary.to_csv(f"{csv_prefix}_summary.csv", index=False)
-        scores.to_csv(f"{csv_prefix}_scores.csv", index=False)
-    if plot:
-        from .plots import recognition_figure
+    with outputs:
+        if "fits" in outputs:
+            fits.to_csv(outputs["fits"], index=False)
+        if "summary" in outputs:
+            summary.to_csv(outputs["summary"], index=False)
+            scores.to_csv(outputs["scores"], index=False)
+        if "plot" in outputs:
+            from .plots import recognition_figure
 
-        best = summary.sort_values("rank1", ascending=False).classifier.iloc[0]
-        recognition_figure(scores, best, plot)
+            best = summary.sort_values("rank1", ascending=False).classifier.iloc[0]
+            recognition_figure(scores, best, outputs["plot"])
 
 
 def main():

@@ -91,11 +91,9 @@ def check_depth_map(array, *, source: str = "<array>", intrinsics: Intrinsics | 
 
 def load_depth(path, intrinsics: Intrinsics = KINECT_V1) -> DepthMap:
     """Read a 16-bit PNG (mm, 0 = none), a .npy array or a .mat file holding one 2-D matrix."""
-    path = Path(path)
-    if not path.exists():
-        raise InputError(f"{path}: file not found")
-    if path.is_dir():
-        raise InputError(f"{path}: is a directory, expected a depth map file")
+    from .safeio import MAX_SCAN_BYTES, regular_file
+
+    path = regular_file(path, "depth map file", MAX_SCAN_BYTES)
     suffix = path.suffix.lower()
     if suffix == ".npy":
         raw = _read_npy(path)
@@ -112,8 +110,13 @@ def load_depth(path, intrinsics: Intrinsics = KINECT_V1) -> DepthMap:
 def _read_image(path: Path) -> np.ndarray:
     from PIL import Image, UnidentifiedImageError
 
+    from .safeio import MAX_PIXELS
+
     try:
         with Image.open(path) as img:
+            if img.width * img.height > MAX_PIXELS:  # checked before decoding: no bombs
+                raise InputError(f"{path}: {img.width}x{img.height} pixels, more than a depth map "
+                                 f"can be ({MAX_PIXELS} at most)")
             mode = img.mode
             if mode in ("L", "P", "1", "LA"):
                 raise InputError(f"{path}: 8-bit image (mode {mode}), expected 16-bit depth in mm")
@@ -121,14 +124,29 @@ def _read_image(path: Path) -> np.ndarray:
                 raise InputError(f"{path}: colour image (mode {mode}), "
                                  "expected a single-channel 16-bit depth map in mm")
             return np.array(img)
-    except (UnidentifiedImageError, OSError, SyntaxError) as exc:
+    except Image.DecompressionBombError:
+        raise InputError(f"{path}: its header claims more pixels than a depth map can have "
+                         f"({MAX_PIXELS} at most)") from None
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+        # ValueError: e.g. a text chunk beyond PIL's limit
         raise InputError(f"{path}: not a readable image ({exc.__class__.__name__})") from None
 
 
 def _read_npy(path: Path) -> np.ndarray:
+    from .safeio import MAX_PIXELS
+
     try:
+        with open(path, "rb") as f:  # the header first: it may claim any size
+            version = np.lib.format.read_magic(f)
+            header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                      else np.lib.format.read_array_header_2_0)
+            shape, _, dtype = header(f)
+        if dtype.hasobject:
+            raise InputError(f"{path}: a .npy of Python objects (a pickle), not a depth map")
+        if int(np.prod(shape, dtype=np.float64)) > MAX_PIXELS:
+            raise InputError(f"{path}: an array of shape {shape}, more than a depth map can be")
         return np.load(path, allow_pickle=False)
-    except (ValueError, OSError) as exc:
+    except (ValueError, OSError, EOFError) as exc:
         raise InputError(f"{path}: not a readable .npy array ({exc})") from None
 
 

@@ -15,21 +15,22 @@ from .models import MorphableModel
 
 def load_landmarks(path) -> dict:
     """Reference points {name: (u, v)} from a JSON file, in the scan's pixel coordinates."""
-    import json
+    import math
+
+    from .safeio import read_json
 
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: landmark file not found") from None
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{path}: not a readable JSON landmark file ({exc})") from None
+    data = read_json(path, "landmark file")
     if isinstance(data, dict) and "landmarks_px" in data:  # a synth truth file works as is
         data = data["landmarks_px"]
     try:
-        return {str(k): (float(v[0]), float(v[1])) for k, v in data.items()}
+        points = {str(k): (float(v[0]), float(v[1])) for k, v in data.items()}
     except (AttributeError, TypeError, IndexError, ValueError):
         raise InputError(f"{path}: expected {{\"nose_tip\": [u, v], ...}} pixel positions") from None
+    bad = [k for k, (u, v) in points.items() if not (math.isfinite(u) and math.isfinite(v))]
+    if bad:
+        raise InputError(f"{path}: landmark {bad[0]!r} has a position that is not a finite number")
+    return points
 
 
 def fit_file(path, model: MorphableModel, options: FitOptions = FitOptions(), *,

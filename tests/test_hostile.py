@@ -1,0 +1,106 @@
+"""Hostile input at the edge: each case is one line naming the file, exit 2, no traceback, no
+hang (regressions of the issue's probe classes)."""
+import os
+import struct
+import zlib
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from pointface.cli import cli
+
+
+def _png_header_only(path, width, height):
+    """A PNG whose header claims width x height (16-bit grey) with almost no data."""
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 16, 0, 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64))
+                     + chunk(b"IEND", b""))
+    return path
+
+
+def _npy_header_only(path, shape):
+    with open(path, "wb") as f:
+        np.lib.format.write_array_header_1_0(f, {"descr": "<u2", "fortran_order": False, "shape": shape})
+    return path
+
+
+def _refused(args, *needles):
+    out = CliRunner().invoke(cli, args)
+    assert out.exit_code == 2, out.output
+    assert "Traceback" not in out.output and out.output.count("\n") == 1, out.output
+    for needle in needles:
+        assert needle in out.output, out.output
+    return out
+
+
+def test_a_fifo_is_refused_not_waited_on(tmp_path):
+    fifo = tmp_path / "scan.png"
+    os.mkfifo(fifo)
+    _refused(["fit", str(fifo)], "not a regular file")
+    good = tmp_path / "ok.png"
+    CliRunner().invoke(cli, ["synth", str(good), "--seed", "1"])
+    os.mkfifo(tmp_path / "k.json")
+    _refused(["fit", str(good), "--intrinsics", str(tmp_path / "k.json")], "not a regular file")
+
+
+def test_crafted_images_and_arrays_are_refused_before_they_are_decoded(tmp_path):
+    _refused(["fit", str(_png_header_only(tmp_path / "bomb.png", 20000, 20000))], "pixels")
+    _refused(["fit", str(_png_header_only(tmp_path / "big.png", 5000, 5000))], "5000x5000")
+    _refused(["fit", str(_npy_header_only(tmp_path / "huge.npy", (400000, 400000)))], "huge.npy")
+
+
+def test_a_very_long_file_name_is_one_line(tmp_path):
+    _refused(["fit", str(tmp_path / ("x" * 300 + ".png"))])
+
+
+@pytest.mark.parametrize("content, needle", [
+    ('{"fx": 500, "fy": 500, "cx": 320, "cy": 240, "width": "abc"}', "width"),
+    ('{"fx": 500, "fy": 500, "cx": 320, "cy": 240, "height": [480]}', "height"),
+    ("[" * 100000 + "]" * 100000, "nested too deeply"),
+    ('{"fx": NaN, "fy": 500, "cx": 320, "cy": 240}', "NaN"),
+    (b"\xff\xfe{}", "UTF-8"),
+])
+def test_bad_intrinsics_json(tmp_path, content, needle):
+    scan = tmp_path / "scan.png"
+    CliRunner().invoke(cli, ["synth", str(scan), "--seed", "1"])
+    k = tmp_path / "k.json"
+    k.write_bytes(content if isinstance(content, bytes) else content.encode())
+    _refused(["fit", str(scan), "--intrinsics", str(k)], "k.json", needle)
+
+
+@pytest.mark.parametrize("content", ['{"nose_tip": [1e400, 3]}', '{"nose_tip": ["a", 3]}',
+                                     '{"nose_tip": [NaN, 3]}'])
+def test_bad_landmarks_json(tmp_path, content):
+    scan = tmp_path / "scan.png"
+    CliRunner().invoke(cli, ["synth", str(scan), "--seed", "1"])
+    points = tmp_path / "points.json"
+    points.write_text(content)
+    _refused(["fit", str(scan), "--landmarks", str(points)], "points.json")
+
+
+def test_outputs_are_planned_first_and_written_all_or_none(tmp_path):
+    from pointface.outputs import FIGURE, JSON, OutputPlan
+
+    scan = tmp_path / "scan.png"
+    CliRunner().invoke(cli, ["synth", str(scan), "--seed", "1"])
+    before = sorted(p.name for p in tmp_path.iterdir())
+    _refused(["fit", str(scan), "--json", str(tmp_path / "out.json"), "--plot", str(tmp_path / "plot")],
+             "unknown file type for --plot")
+    _refused(["fit", str(scan), "--json", str(tmp_path / "nodir" / "out.json")], "does not exist")
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+    with pytest.raises(RuntimeError):
+        with OutputPlan(json=(tmp_path / "a.json", JSON), plot=(tmp_path / "a.png", FIGURE)) as plan:
+            plan["json"].write_text("{}")
+            assert plan["plot"].suffix == ".png"  # format detection by name still works
+            raise RuntimeError("the plot failed")
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+@pytest.mark.parametrize("coefficients", ["nan,1", "1e308", "inf"])
+def test_synth_refuses_coefficients_that_make_no_face(tmp_path, coefficients):
+    out = CliRunner().invoke(cli, ["synth", str(tmp_path / "s.png"), "--coefficients", coefficients])
+    assert out.exit_code == 2 and "finite" in out.output and not list(tmp_path.iterdir())
