@@ -1,6 +1,7 @@
-"""Recognition benchmarks: real people (kinect2-faces), synthetic people made by another model
-than the fitted one and by the fitted one, one person enrolled, and identification latency for
-a gallery of 1000 people; tables go to BENCHMARKS.md, the DET plot to benchmarks/recognition.png.
+"""Recognition benchmarks: real people (kinect2-faces), synthetic people in the hard simulator's
+scenes (in and outside the fitted span) and in the plain one, one person enrolled, and
+identification latency for a gallery of 1000 people; tables go to BENCHMARKS.md, the DET plot to
+benchmarks/recognition.png.
 
 Usage: python benchmarks/recognition.py [--refit] [--skip-latency]
 
@@ -66,6 +67,43 @@ def one_person_enrolled(fits):
     return frame.mean()
 
 
+def fused(fits, lengths=(1, 3, 6), enrolled=5):
+    """`identify --fuse` on sequences of `length` consecutive probe frames of one person (the
+    fold protocol above, whitened)."""
+    from pointface.dataset import coefficient_matrix
+    from pointface.recognition import Identifier
+
+    fits = fits.reset_index(drop=True)
+    ok = (fits.status == "ok").to_numpy()
+    X, w = coefficient_matrix(fits), fits.quality.to_numpy(float)
+    rank = fits[ok].groupby("person").cumcount().reindex(fits.index).to_numpy()
+    enrol = ok & (rank < enrolled)
+    index = fits.groupby("person").cumcount().to_numpy()
+    rows = []
+    for length in lengths:
+        right = accepted = known = rejected = strangers = 0
+        for stranger in sorted(fits.person.unique()):
+            train = enrol & (fits.person != stranger).to_numpy()
+            identifier = Identifier("whitened").fit(X[train], fits.person[train], w[train])
+            for person in sorted(fits.person.unique()):
+                probes = np.flatnonzero(ok & ~enrol & (fits.person == person).to_numpy())
+                for group in np.unique(index[probes] // length):
+                    r = probes[index[probes] // length == group]
+                    match = identifier.identify_fused(X[r], w[r])
+                    if person == stranger:
+                        strangers += 1
+                        rejected += match.person is None
+                    else:
+                        known += 1
+                        right += match.best == person
+                        accepted += match.person == person
+        rows.append({"frames fused": length, "sequences": known + strangers,
+                     "rank1": f"{100 * right / known:.1f} %",
+                     "open-set accuracy": f"{100 * accepted / known:.1f} %",
+                     "strangers rejected": f"{100 * rejected / strangers:.1f} %"})
+    return pd.DataFrame(rows)
+
+
 def latency(people=1000, scans=7, k=20):
     """Per classifier: train + calibrate once (s), and identify one probe (ms, median of 20):
     open the gallery read-only, load its cached identifier, score, gate."""
@@ -128,16 +166,25 @@ def main():
                   f"One person enrolled (each of the 30 ordered pairs of people, whitened): "
                   f"{100 * single.strangers_rejected:.1f} % of the stranger's frames rejected, "
                   f"{100 * single.false_rejection:.1f} % of the person's own frames rejected.", "",
-                  "DET curves: `benchmarks/recognition.png`.", ""]
+                  "DET curves: `benchmarks/recognition.png`.", "",
+                  "Fused probes (`identify --fuse`): consecutive probe frames of one person, "
+                  "their quality-weighted mean identity judged like one probe (no credit taken "
+                  "for the frames being several, so a fused stranger also comes closer):", "",
+                  markdown_table(fused(fits)), ""]
         print("\n".join(lines), flush=True)
-    default, procedural = load_model("default"), load_model("procedural")
-    for label, scan_model in (("people made by the procedural model (outside the fitted span), "
-                               "fitted with the default ICT model", procedural),
-                              ("people made by the default model itself (best case)", default)):
-        fits = fit_people(default, 9, 12, FitOptions(components=20), seed=1, scan_model=scan_model)
+    default = load_model("default")
+    for label, components, hard in (
+            ("in hard scenes (torso, wall or chair, flying pixels, fringes, beards, glasses, "
+             "hands; 0.65-1.1 m, yaw to +-30 deg), made from all 20 modes and fitted with 10: "
+             "outside the fitted span", 10, True),
+            ("in the same hard scenes, fitted with all 20 modes", 20, True),
+            ("in the plain simulator (head alone, 0.7 m, yaw to +-20 deg), fitted with 20: the "
+             "best case", 20, False)):
+        fits = fit_people(default, 9, 12, FitOptions(components=components), seed=1, hard=hard)
         summary, _ = open_set_protocol(fits)
-        lines += [f"### Synthetic: 9 {label}, 12 Kinect v1 scans each", "",
-                  markdown_table(shown(summary)), ""]
+        ok = int((fits.status == "ok").sum())
+        lines += [f"### Synthetic: 9 people of the default model {label}; 12 Kinect v1 scans "
+                  f"each, {ok} fitted", "", markdown_table(shown(summary)), ""]
         print("\n".join(lines[-4:]), flush=True)
     if not args.skip_latency:
         lines += ["### Identification latency: 1000 enrolled people x 7 fits, 20 coefficients", "",

@@ -89,11 +89,18 @@ def check_depth_map(array, *, source: str = "<array>", intrinsics: Intrinsics | 
     return depth
 
 
-def load_depth(path, intrinsics: Intrinsics = KINECT_V1) -> DepthMap:
-    """Read a 16-bit PNG (mm, 0 = none), a .npy array or a .mat file holding one 2-D matrix."""
+def load_depth(path, intrinsics: Intrinsics | None = None) -> DepthMap:
+    """Read a 16-bit PNG (mm, 0 = none), a .npy array or a .mat file holding one 2-D matrix.
+
+    intrinsics : the camera; None (default) takes the `scan.intrinsics.json` sidecar beside the
+        file when there is one (as the CLI does), else the Kinect v1 preset."""
     from .safeio import MAX_SCAN_BYTES, regular_file
 
     path = regular_file(path, "depth map file", MAX_SCAN_BYTES)
+    if intrinsics is None:
+        from .camera import resolve_intrinsics
+
+        intrinsics, _ = resolve_intrinsics(None, path)
     suffix = path.suffix.lower()
     if suffix == ".npy":
         raw = _read_npy(path)

@@ -31,24 +31,34 @@ def shape_rmse(model: MorphableModel, fitted_alpha, true_alpha, *, region: str =
 # ---- the thesis's recognition protocol (chapter 7), on real or synthetic people -----------------
 
 def synthetic_people(model: MorphableModel, people: int, scans: int, *, seed: int = 0,
-                     hair_mm: float = 0.0, scan_range=(10, 15)):
+                     hair_mm: float = 0.0, scan_range=(10, 15), hard: bool = False):
     """Yield (person, scan index, depth uint16, truth) for `people` random identities; `scans` per
     person (0: a random number in scan_range, like the thesis's 10-15). Every second scan of a
-    person gets `hair_mm` of hair."""
-    from .synth import synthesize
+    person gets `hair_mm` of hair. `hard`: each scan in a hard scene of the simulator (torso,
+    wall or chair, flying pixels, sometimes a fringe, a beard, glasses or a hand; synth.random_scene)
+    with yaw up to +-30 deg."""
+    from .synth import random_pose, random_scene, synthesize
 
     rng = np.random.default_rng(seed)
     for p in range(people):
         identity = np.clip(rng.standard_normal(model.n_components), -3, 3)
         count = scans or int(rng.integers(scan_range[0], scan_range[1] + 1))
         for s in range(count):
+            extra = {}
+            if hard:
+                from .camera import KINECT_V1
+
+                shape = model.instance(identity)
+                extra = {"scene": random_scene(rng),
+                         "pose": random_pose(model, shape, KINECT_V1, rng, (650.0, 1100.0),
+                                             yaw_deg=(-30.0, 30.0))}
             depth, truth = synthesize(model, rng=rng, coefficients=identity,
-                                      hair_mm=hair_mm if s % 2 else 0.0)
+                                      hair_mm=hair_mm if s % 2 else 0.0, **extra)
             yield f"person{p + 1:02d}", s, depth, truth
 
 
 def fit_people(model, people, scans, fit_options, *, seed=0, hair_mm=0.0, progress=None,
-               scan_model=None):
+               scan_model=None, hard=False):
     """Fit `model` to every synthetic scan: a fit table (see dataset.py) with the shape RMSE
     against the truth as one more column. `scan_model` makes the people (default: `model`
     itself, the best case); with another model the people lie outside the fitted span and the
@@ -62,7 +72,8 @@ def fit_people(model, people, scans, fit_options, *, seed=0, hair_mm=0.0, progre
 
     rows = []
     maker = scan_model or model
-    for person, s, depth, truth in synthetic_people(maker, people, scans, seed=seed, hair_mm=hair_mm):
+    for person, s, depth, truth in synthetic_people(maker, people, scans, seed=seed, hair_mm=hair_mm,
+                                                    hard=hard):
         face = preprocess(DepthMap(check_depth_map(depth, source=f"{person}/{s}"), KINECT_V1))
         result = fit(face, model, fit_options)
         row = fit_row(result, person=person, scan=f"{person}/{s:02d}")
@@ -111,7 +122,7 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
     for stranger in people:
         train = enrol_mask & (fits.person != stranger).to_numpy()
         probes = ~enrol_mask & ok
-        if len(set(fits.person[train])) < 1:
+        if not train.any() or not probes.any():
             continue
         for name in names:
             ident = Identifier(name, target_frr).fit(X[train], fits.person[train], weights[train])

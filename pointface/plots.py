@@ -1,4 +1,8 @@
-"""Figures (matplotlib, Agg): the thesis's scan | fitted depth | residual panels, and more."""
+"""Figures: the thesis's scan | fitted depth | residual panels, and the recognition plots.
+
+Built with matplotlib's object API (`matplotlib.figure.Figure`), never pyplot: importing or
+calling these does not switch the user's backend (a notebook's inline plots keep working), and
+each function returns its Figure (shown inline in a notebook) and saves it when given a path."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -6,13 +10,10 @@ from pathlib import Path
 import numpy as np
 
 
-def _pyplot():
-    import matplotlib
+def _figure(**kwargs):
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return Figure(**kwargs)
 
 
 def save_figure(fig, path) -> None:
@@ -23,17 +24,17 @@ def save_figure(fig, path) -> None:
     tmp.replace(path)
 
 
-def fit_figure(scan_mm: np.ndarray, model_mm: np.ndarray, path, *, title: str = "",
-               limit_mm: float = 10.0) -> None:
+def fit_figure(scan_mm: np.ndarray, model_mm: np.ndarray, path=None, *, title: str = "",
+               limit_mm: float = 10.0):
     """Scan | fitted model depth | residual (scan - model) heat map with a colour bar in mm.
 
     scan_mm, model_mm : (H, W) depth in mm, NaN (or 0 in the scan) where there is none.
     """
-    plt = _pyplot()
     scan = np.where(scan_mm > 0, scan_mm, np.nan)
     both = np.concatenate([scan[np.isfinite(scan)], model_mm[np.isfinite(model_mm)]])
     lo, hi = (np.percentile(both, [1, 99]) if both.size else (0, 1))
-    fig, axes = plt.subplots(1, 3, figsize=(12, 4.6))
+    fig = _figure(figsize=(12, 4.6))
+    axes = fig.subplots(1, 3)
     for ax, image, name in ((axes[0], scan, "scan"), (axes[1], model_mm, "fitted model")):
         im = ax.imshow(image, cmap="viridis_r", vmin=lo, vmax=hi)
         ax.set_title(f"{name} depth")
@@ -46,18 +47,19 @@ def fit_figure(scan_mm: np.ndarray, model_mm: np.ndarray, path, *, title: str = 
     fig.colorbar(im, ax=axes[2], shrink=0.8, label="mm")
     if title:
         fig.suptitle(title)
-    save_figure(fig, path)
-    plt.close(fig)
+    if path is not None:
+        save_figure(fig, path)
+    return fig
 
 
-def recognition_figure(scores, classifier: str, path) -> None:
+def recognition_figure(scores, classifier: str = "whitened", path=None):
     """Confusion matrix of one classifier's known probes, and the open-set DET curve of every
     classifier: known probes missed (not identified, or rejected) against strangers accepted,
     as the gate's distance threshold is swept. `scores` as `evaluation.open_set_protocol` returns."""
     import numpy as np
 
-    plt = _pyplot()
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 5))
+    fig = _figure(figsize=(12, 5))
+    ax1, ax2 = fig.subplots(1, 2)
     part = scores[(scores.classifier == classifier) & scores.enrolled]
     labels = sorted(set(part.truth) | set(part.best))
     index = {label: i for i, label in enumerate(labels)}
@@ -88,5 +90,6 @@ def recognition_figure(scores, classifier: str, path) -> None:
     ax2.set_title("open-set DET (gate distance swept)")
     ax2.legend(fontsize=8)
     ax2.grid(alpha=0.3)
-    save_figure(fig, path)
-    plt.close(fig)
+    if path is not None:
+        save_figure(fig, path)
+    return fig

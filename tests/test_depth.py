@@ -91,3 +91,15 @@ def test_roi_crop_shifts_principal_point(synthetic_scan):
     np.testing.assert_allclose(p_full, p_crop)
     with pytest.raises(InputError, match="outside the 640x480 image"):
         crop_roi(d, (600, 100, 100, 100))
+
+
+def test_load_depth_takes_the_sidecar_like_the_cli(tmp_path):
+    from click.testing import CliRunner
+
+    from pointface.cli import cli
+
+    CliRunner().invoke(cli, ["synth", str(tmp_path / "s.png"), "--seed", "2",
+                             "--intrinsics", "525,525,319.5,239.5"])
+    assert (tmp_path / "s.intrinsics.json").exists()
+    assert load_depth(tmp_path / "s.png").intrinsics.fx == 525
+    assert load_depth(tmp_path / "s.png", KINECT_V1).intrinsics.fx == KINECT_V1.fx

@@ -315,3 +315,32 @@ def test_enrol_identify_cli_end_to_end(tmp_path):
     assert out.exit_code == 0 and len(fused) == 1 and fused[0]["best_match"] == "bob"
     out = runner.invoke(cli, ["gallery", "export", str(tmp_path / "fits.csv"), "--db", db])
     assert out.exit_code == 0 and (tmp_path / "fits.csv").read_text().startswith("person,")
+
+
+def test_evaluate_a_folder_of_real_people(tmp_path):
+    """`pointface evaluate FOLDER` on real Kinect v2 frames: two people, six frames each."""
+    import shutil
+
+    from conftest import SHARED
+
+    faces = SHARED / "data" / "kinect2-faces"
+    if not faces.exists():
+        pytest.skip("../shared/data/kinect2-faces is absent")
+    for person in ("person01", "person04"):
+        (tmp_path / "people" / person).mkdir(parents=True)
+        for frame in range(6):
+            for suffix in (".png", ".intrinsics.json"):
+                shutil.copy(faces / person / f"{frame:02d}{suffix}", tmp_path / "people" / person)
+    runner = CliRunner()
+    args = ["evaluate", str(tmp_path / "people"), "--enrolled", "3", "--fits", str(tmp_path / "fits.csv"),
+            "--json", "--workers", "2"]
+    out = runner.invoke(cli, args)
+    assert out.exit_code == 0, out.output
+    summary = {row["classifier"]: row for row in json.loads(out.output)}
+    assert set(summary) == set(CLASSIFIERS) and summary["whitened"]["folds"] == 2
+    assert summary["whitened"]["rank1"] == 1.0  # with one other person enrolled, rank-1 is trivial
+    assert summary["whitened"]["strangers_rejected"] >= 0.5
+    table = (tmp_path / "fits.csv").read_text()
+    assert table.startswith("scan,person,status") and table.count("\n") == 13
+    again = runner.invoke(cli, args + ["--plot", str(tmp_path / "det.png")])  # reads the table
+    assert again.exit_code == 0 and (tmp_path / "det.png").stat().st_size > 1000
