@@ -104,3 +104,47 @@ def test_outputs_are_planned_first_and_written_all_or_none(tmp_path):
 def test_synth_refuses_coefficients_that_make_no_face(tmp_path, coefficients):
     out = CliRunner().invoke(cli, ["synth", str(tmp_path / "s.png"), "--coefficients", coefficients])
     assert out.exit_code == 2 and "finite" in out.output and not list(tmp_path.iterdir())
+
+
+def _npz_model(path, **override):
+    rng = np.random.default_rng(0)
+    n = 50
+    arrays = {"mean": rng.normal(0, 50, (n, 3)), "basis": np.linalg.qr(rng.normal(size=(3 * n, 4)))[0],
+              "sigma": np.ones(4), "triangles": np.array([[0, 1, 2], [2, 3, 4]], np.int32),
+              "landmark_names": np.array(["nose_tip"]), "landmark_index": np.array([7])}
+    arrays.update(override)
+    np.savez(path, **arrays)
+    return path
+
+
+@pytest.mark.parametrize("override, needle", [
+    ({"mean": np.array(["a", "b", "c"])}, "could not convert string"),
+    ({"mean": np.full((50, 3), np.nan)}, "NaN"),
+    ({"triangles": np.zeros((0, 3), np.int32)}, "non-empty"),
+    ({"triangles": np.array([[0, 1, 99]], np.int32)}, "vertex 99"),
+    ({"landmark_index": np.array([5000])}, "landmark 'nose_tip' is vertex 5000"),
+    ({"sigma": np.ones(3)}, "3 standard deviations for 4 components"),
+])
+def test_malformed_model_arrays_are_one_line(tmp_path, override, needle):
+    path = _npz_model(tmp_path / "m.npz", **override)
+    _refused(["model", "info", str(path)], "m.npz", needle)
+
+
+def test_malformed_ict_obj_files_are_one_line(tmp_path):
+    import shutil
+
+    from conftest import ICT
+
+    if not ICT.exists():
+        pytest.skip("../shared/models/ict-facekit is absent")
+    folder = tmp_path / "FaceXModel"
+    folder.mkdir()
+    for name in ("generic_neutral_mesh.obj", "identity000.obj"):
+        shutil.copy(ICT / name, folder)
+    neutral = folder / "generic_neutral_mesh.obj"
+    text = neutral.read_text()
+    for bad, needle in (("f a b c\n", "line"), ("f \n", "line")):
+        neutral.write_text(text + bad)
+        _refused(["model", "info", str(folder)], "generic_neutral_mesh.obj", needle)
+    neutral.write_bytes(text.encode() + b"\n# \xff\xfe\n")
+    _refused(["model", "info", str(folder)], "not UTF-8")

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ModelError
-from .base import MorphableModel, with_default_regions
+from .base import MorphableModel, validated, with_default_regions
 
 __all__ = ["MorphableModel", "load_model", "procedural_model", "DEFAULT_MODEL", "PROCEDURAL_MODEL"]
 
@@ -30,23 +30,32 @@ def load_model(path=None) -> MorphableModel:
     path = Path(path)
     if not path.exists():
         raise ModelError(f"{path}: model file not found")
-    if path.is_dir():
-        from . import ict
-        model = ict.load(path)
-    elif path.suffix.lower() == ".mat":
-        from . import bfm2009
-        model = bfm2009.load(path)
-    elif path.suffix.lower() in (".h5", ".hdf5"):
-        from . import statismo
-        model = statismo.load(path)
-    elif path.suffix.lower() == ".npz":
-        try:
-            model = _from_npz(path, source=str(path))
-        except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
-            raise ModelError(f"{path}: not a pointface .npz model ({exc.__class__.__name__}: {exc})") from None
-    else:
-        raise ModelError(f"{path}: unknown model layout (expected .mat, .h5, .npz or an ICT folder)")
-    return with_default_regions(model)
+    if not path.is_dir() and not path.is_file():
+        raise ModelError(f"{path}: not a regular file (a pipe or a device), expected a model")
+    try:
+        if path.is_dir():
+            from . import ict
+            model = ict.load(path)
+        elif path.suffix.lower() == ".mat":
+            from . import bfm2009
+            model = bfm2009.load(path)
+        elif path.suffix.lower() in (".h5", ".hdf5"):
+            from . import statismo
+            model = statismo.load(path)
+        elif path.suffix.lower() == ".npz":
+            try:
+                model = _from_npz(path, source=str(path))
+            except (KeyError, zipfile.BadZipFile) as exc:
+                raise ModelError(f"{path}: not a pointface .npz model ({exc.__class__.__name__}: {exc})") from None
+        else:
+            raise ModelError(f"{path}: unknown model layout (expected .mat, .h5, .npz or an ICT folder)")
+    except (ValueError, TypeError, IndexError, KeyError, OSError) as exc:
+        # a layout's loader met something its documentation does not allow (a word where a
+        # vertex index should be, text that is not UTF-8, a string for the mean, ...)
+        what = str(exc).splitlines()[0][:160] if str(exc) else ""
+        raise ModelError(f"{path}: malformed model file ({exc.__class__.__name__}"
+                         + (f": {what}" if what else "") + ")") from None
+    return with_default_regions(validated(model, str(path)))
 
 
 def procedural_model() -> MorphableModel:

@@ -109,6 +109,48 @@ def crop_by_depth(mean: np.ndarray, nose_tip: int, radius_mm: float = CROP_RADIU
     return near & in_front
 
 
+def validated(model: MorphableModel, source: str) -> MorphableModel:
+    """The model when its arrays are what the type promises (numbers of the right shapes, finite,
+    triangles and landmarks indexing existing vertices), else a one-line ModelError."""
+    from ..errors import ModelError
+
+    def fail(problem):
+        raise ModelError(f"{source}: {problem}")
+
+    arrays = {"mean": model.mean, "basis": model.basis, "sigma": model.sigma,
+              "triangles": model.triangles}
+    for name, a in arrays.items():
+        if not isinstance(a, np.ndarray) or a.dtype.kind not in "fiu":
+            fail(f"the {name} is not an array of numbers")
+    n = model.mean.shape[0] if model.mean.ndim == 2 else 0
+    if model.mean.ndim != 2 or model.mean.shape[1] != 3 or n < 3:
+        fail(f"the mean must be (vertices, 3), not {model.mean.shape}")
+    if model.basis.ndim != 2 or model.basis.shape[0] != 3 * n:
+        fail(f"the shape basis is {model.basis.shape}, expected ({3 * n}, components) for {n} vertices")
+    if model.sigma.shape != (model.basis.shape[1],):
+        fail(f"{model.sigma.size} standard deviations for {model.basis.shape[1]} components")
+    for name in ("mean", "basis", "sigma"):
+        if not np.isfinite(arrays[name]).all():
+            fail(f"the {name} holds NaN or infinite values")
+    if (model.sigma <= 0).any():
+        fail("a standard deviation is zero or negative")
+    t = model.triangles
+    if t.dtype.kind not in "iu" or t.ndim != 2 or t.shape[1] != 3 or len(t) == 0:
+        fail(f"the triangles must be a non-empty (t, 3) integer array, not {t.shape} {t.dtype}")
+    if t.min() < 0 or t.max() >= n:
+        fail(f"a triangle uses vertex {int(t.max()) if t.max() >= n else int(t.min())}, "
+             f"the mesh has {n} (0..{n - 1})")
+    for name, index in model.landmarks.items():
+        if not isinstance(index, (int, np.integer)) or not 0 <= index < n:
+            fail(f"landmark {name!r} is vertex {index!r}, the mesh has {n} (0..{n - 1})")
+    if model.expression_basis is not None:
+        e = model.expression_basis
+        if e.ndim != 2 or e.shape[0] != 3 * n or not np.isfinite(e).all() or \
+                model.expression_sigma is None or model.expression_sigma.shape != (e.shape[1],):
+            fail("the expression basis does not match the mesh or holds NaN")
+    return model
+
+
 def with_default_regions(model: MorphableModel) -> MorphableModel:
     """Add the "crop" and "inner_face" regions where the loader did not define them."""
     regions = dict(model.regions)

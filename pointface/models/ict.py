@@ -22,12 +22,18 @@ IBUG = {"nose_tip": 30, "eye_outer_right": 36, "eye_inner_right": 39, "eye_inner
 EXPRESSIONS = ("jawOpen", "eyeBlink_L", "eyeBlink_R")
 
 
-def read_obj_vertices(path: Path, count: int | None = None) -> np.ndarray:
-    """The `v x y z` lines of an OBJ file as (n, 3) float64 (the first `count` only, if given)."""
+def _obj_text(path: Path) -> str:
     try:
-        text = path.read_text()
+        return path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError:
+        raise ModelError(f"{path}: not an OBJ file (not UTF-8 text)") from None
     except OSError as exc:
         raise ModelError(f"{path}: cannot read ({exc.strerror})") from None
+
+
+def read_obj_vertices(path: Path, count: int | None = None) -> np.ndarray:
+    """The `v x y z` lines of an OBJ file as (n, 3) float64 (the first `count` only, if given)."""
+    text = _obj_text(path)
     rows = re.findall(r"^v\s+(\S+)\s+(\S+)\s+(\S+)", text, flags=re.M)
     if not rows:
         raise ModelError(f"{path}: no vertices in this OBJ file")
@@ -41,10 +47,16 @@ def read_obj_vertices(path: Path, count: int | None = None) -> np.ndarray:
 def read_obj_triangles(path: Path, keep: int) -> np.ndarray:
     """Faces (triangles and quads, split) whose vertices all lie below index `keep`; 0-based."""
     tris = []
-    for line in path.read_text().splitlines():
-        if not line.startswith("f "):
+    for number, line in enumerate(_obj_text(path).splitlines(), 1):
+        if not line.startswith("f ") and line.strip() != "f":
             continue
-        idx = [int(p.split("/")[0]) - 1 for p in line.split()[1:]]
+        try:
+            idx = [int(p.split("/")[0]) - 1 for p in line.split()[1:]]
+        except ValueError:
+            idx = []
+        if len(idx) < 3 or min(idx) < 0:
+            raise ModelError(f"{path}: line {number}: a face needs three or more vertex numbers, "
+                             f"got {line.strip()[:40]!r}")
         if max(idx) >= keep:
             continue
         for i in range(1, len(idx) - 1):
