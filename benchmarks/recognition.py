@@ -86,7 +86,8 @@ def fused(fits, lengths=(1, 3, 6), enrolled=5):
             train = enrol & (fits.person != stranger).to_numpy()
             identifier = Identifier("whitened").fit(X[train], fits.person[train], w[train])
             for person in sorted(fits.person.unique()):
-                probes = np.flatnonzero(ok & ~enrol & (fits.person == person).to_numpy())
+                probes = np.flatnonzero(ok & (~enrol | (person == stranger))
+                                        & (fits.person == person).to_numpy())
                 for group in np.unique(index[probes] // length):
                     r = probes[index[probes] // length == group]
                     match = identifier.identify_fused(X[r], w[r])

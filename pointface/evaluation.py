@@ -120,8 +120,9 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
     people = sorted(fits.person.unique())
     score_rows = []
     for stranger in people:
-        train = enrol_mask & (fits.person != stranger).to_numpy()
-        probes = ~enrol_mask & ok
+        is_stranger = (fits.person == stranger).to_numpy()
+        train = enrol_mask & ~is_stranger
+        probes = ok & (~enrol_mask | is_stranger)  # every frame of the stranger is a probe
         if not train.any() or not probes.any():
             continue
         for name in names:

@@ -25,7 +25,7 @@ def load_landmarks(path) -> dict:
         data = data["landmarks_px"]
     try:
         points = {str(k): (float(v[0]), float(v[1])) for k, v in data.items()}
-    except (AttributeError, TypeError, IndexError, ValueError):
+    except (AttributeError, TypeError, IndexError, KeyError, ValueError):
         raise InputError(f"{path}: expected {{\"nose_tip\": [u, v], ...}} pixel positions") from None
     bad = [k for k, (u, v) in points.items() if not (math.isfinite(u) and math.isfinite(v))]
     if bad:

@@ -281,6 +281,9 @@ def test_protocol_on_separable_people():
     assert (summary.rank1 == 1.0).all() and (summary.folds == 5).all()
     assert (summary.strangers_rejected == 1.0).all()
     assert not scores.scan.eq("p0/3").any()  # a failed fit is neither enrolled nor a probe
+    # every well-fitted frame of the stranger is probed, the enrolled ones of the others are not
+    assert summary.stranger_probes["whitened"] == 49
+    assert summary.known_probes["whitened"] == (40 - 20) + 4 * (39 - 20)
 
 
 def test_enrol_identify_cli_end_to_end(tmp_path):
