@@ -482,6 +482,11 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
     from .recognition.gallery import printable
     from .recognition.workflow import enrol_files
 
+    if not any(Path(p).is_file() for p in scans):  # nothing to enrol: do not create a gallery
+        for p in scans:
+            click.echo(f"pointface: skipped {p}: {'not a regular file' if Path(p).exists() else 'file not found'}",
+                       err=True)
+        raise PointfaceError(f"no scan of {printable(person)} could be read; gallery unchanged")
     gallery = _open_gallery(db_path, create=True, readonly=False)
     bar = _bar(len(scans), f"enrol {printable(person)}", quiet)
     try:

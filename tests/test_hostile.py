@@ -148,3 +148,11 @@ def test_malformed_ict_obj_files_are_one_line(tmp_path):
         _refused(["model", "info", str(folder)], "generic_neutral_mesh.obj", needle)
     neutral.write_bytes(text.encode() + b"\n# \xff\xfe\n")
     _refused(["model", "info", str(folder)], "not UTF-8")
+
+
+def test_enrol_of_nothing_readable_creates_no_gallery(tmp_path):
+    os.symlink("/dev/zero", tmp_path / "zero.png")
+    out = CliRunner().invoke(cli, ["enrol", "alice", str(tmp_path / "missing.png"), str(tmp_path / "zero.png"),
+                                   "--db", str(tmp_path / "g.sqlite")])
+    assert out.exit_code == 2 and "not a regular file" in out.output and "file not found" in out.output
+    assert not (tmp_path / "g.sqlite").exists()

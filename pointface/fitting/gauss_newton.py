@@ -162,13 +162,6 @@ def gauss_newton_fit(problem: FitProblem, start: Pose, schedule: GaussNewtonSche
                                "robust_scale_mm": float(scale) if system else None})
     info["iterations"] = iterations
     info["occluded_pixels"] = int(occluded.sum())
-    if system is not None:
-        # The posterior covariance of the shape coefficients (sigma^2) at the last linearisation,
-        # pose and expression marginalised: how well this scan pins each coefficient down.
-        try:
-            info["shape_covariance"] = np.linalg.inv(hessian)[7:7 + k, 7:7 + k].tolist()
-        except np.linalg.LinAlgError:
-            pass
     return state.pose(), state.alpha, state.beta, info
 
 

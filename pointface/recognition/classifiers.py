@@ -49,25 +49,38 @@ def _weighted(X, y, sample_weight):
     return X[keep], y[keep], w[keep]
 
 
-def within_person_covariance(X, codes, weights) -> np.ndarray:
-    """The pooled within-person covariance of X (people given by integer `codes`), weighted,
-    shrunk towards tr/k times the identity by the Ledoit-Wolf amount (so that it is well
-    conditioned with few scans per person). The identity when there is nothing to pool."""
-    k = X.shape[1]
+def pooled_scatter(X, codes, weights):
+    """The pooled within-person scatter of X (people by integer `codes`), weighted (weights
+    relative to their mean): (scatter (k, k), degrees of freedom, Ledoit-Wolf shrinkage, means)."""
     means = np.stack([np.average(X[codes == c], axis=0, weights=weights[codes == c])
                       for c in range(codes.max() + 1)])
     residual = (X - means[codes]) * np.sqrt(weights / weights.mean())[:, None]
     dof = len(X) - (codes.max() + 1)
+    shrinkage = 1.0
+    if dof > 1 and np.any(residual):
+        from sklearn.covariance import ledoit_wolf_shrinkage
+
+        shrinkage = float(ledoit_wolf_shrinkage(residual, assume_centered=True))
+    return residual.T @ residual, dof, shrinkage, means
+
+
+def shrunk_covariance(scatter, dof, shrinkage) -> np.ndarray:
+    """scatter / dof shrunk towards tr/k times the identity; the identity when there is nothing."""
+    k = scatter.shape[0]
     if dof < 1:
         return np.eye(k)
-    from sklearn.covariance import ledoit_wolf_shrinkage
-
-    cov = residual.T @ residual / dof
+    cov = scatter / dof
     target = np.trace(cov) / k
     if target <= 0:
         return np.eye(k)
-    shrinkage = float(ledoit_wolf_shrinkage(residual, assume_centered=True)) if dof > 1 else 1.0
     return (1 - shrinkage) * cov + shrinkage * target * np.eye(k)
+
+
+def within_person_covariance(X, codes, weights) -> np.ndarray:
+    """The pooled within-person covariance of X, weighted, shrunk towards tr/k times the identity
+    by the Ledoit-Wolf amount (so that it is well conditioned with few scans per person)."""
+    scatter, dof, shrinkage, _ = pooled_scatter(X, codes, weights)
+    return shrunk_covariance(scatter, dof, shrinkage)
 
 
 class _CentroidClassifier(ClassifierMixin, BaseEstimator):

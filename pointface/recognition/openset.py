@@ -22,6 +22,7 @@ DEFAULT_FRR = 0.05
 # With fewer genuine leave-one-out distances than this the quantile is a guess: the threshold
 # is then no lower than the chi distribution's quantile for the same false-rejection rate.
 MIN_GENUINE_FOR_QUANTILE = 20
+MAX_GENUINE = 2000  # leave-one-out on a seeded sample beyond this: calibration stays quick
 
 
 @dataclass(frozen=True)
@@ -127,20 +128,34 @@ class Identifier:
 
 
 def _genuine_distances(gate, X, y, sample_weight) -> np.ndarray:
-    """Each enrolled scan's gate distance to its own person's mean without it (people with one
-    scan have none), corrected like a probe's for the size of that mean."""
+    """Each enrolled scan's gate distance to its own person's mean without it, with the
+    within-person covariance also estimated without it (an in-sample covariance would make these
+    distances smaller than a new probe's), corrected like a probe's for the size of that mean.
+    People with one scan have none. At most MAX_GENUINE scans, a seeded sample beyond."""
+    from .classifiers import pooled_scatter, shrunk_covariance
+
     w = np.ones(len(X)) if sample_weight is None else np.asarray(sample_weight, float)
+    keep = w > 0
+    X, y, w = X[keep], np.asarray(y)[keep], w[keep]
+    classes, codes = np.unique(y, return_inverse=True)
+    scatter, dof, shrinkage, means = pooled_scatter(X, codes, w)
+    relative = w / w.mean()
+    k = X.shape[1]
+    candidates = np.flatnonzero(np.bincount(codes)[codes] >= 2)
+    if len(candidates) > MAX_GENUINE:
+        candidates = np.sort(np.random.default_rng(0).choice(candidates, MAX_GENUINE, replace=False))
     out = []
-    for name in gate.classes_:
-        rows = np.flatnonzero(y == name)
-        if len(rows) < 2:
-            continue
-        for i in rows:
-            others = rows[rows != i]
-            mean = np.average(X[others], axis=0, weights=w[others])
-            n_eff = w[others].sum() ** 2 / (w[others] ** 2).sum()
-            d = np.linalg.norm((X[i] - mean) @ gate.transform_.T)
-            out.append(d / np.sqrt(1 + 1 / n_eff))
+    for i in candidates:
+        c = codes[i]
+        total = w[codes == c].sum()
+        others = (codes == c) & (np.arange(len(X)) != i)
+        residual = X[i] - means[c]
+        without = scatter - relative[i] * total / (total - w[i]) * np.outer(residual, residual)
+        cov = shrunk_covariance(without, dof - 1, shrinkage)
+        offset = residual * total / (total - w[i])  # x_i minus the mean of the others
+        n_eff = w[others].sum() ** 2 / (w[others] ** 2).sum()
+        d2 = offset @ np.linalg.solve(cov, offset) / k
+        out.append(np.sqrt(max(d2, 0.0)) / np.sqrt(1 + 1 / n_eff))
     return np.asarray(out)
 
 
