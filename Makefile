@@ -10,7 +10,7 @@ $(VENV)/.installed: pyproject.toml
 	@sh scripts/ensure-system-deps.sh
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet -e '.[test,dask,parquet]'
 	@touch $@
 
 system-deps:

@@ -85,12 +85,19 @@ def sidecar_path(scan_path: Path) -> Path:
 
 
 def resolve_intrinsics(option: str | None, scan_path: Path | None) -> tuple[Intrinsics, str]:
-    """The explicit option, else the scan's sidecar file, else the Kinect v1 preset; with where
-    they came from ("--intrinsics kinect-v2", "sidecar scan.intrinsics.json", "preset kinect-v1")."""
+    """The explicit option, else the scan's sidecar file, else an organised point cloud's own
+    camera, else the Kinect v1 preset; with where they came from ("--intrinsics kinect-v2", "sidecar scan.intrinsics.json", "preset kinect-v1")."""
     if option:
         return parse_intrinsics(option), f"--intrinsics {option}"
     if scan_path is not None and os.path.isfile(sidecar_path(scan_path)):  # False on any OSError
         return load_intrinsics_json(sidecar_path(scan_path)), f"sidecar {sidecar_path(scan_path)}"
+    if scan_path is not None and Path(scan_path).suffix.lower() in (".pcd", ".ply") \
+            and os.path.isfile(scan_path):
+        from .pointcloud import cloud_intrinsics
+
+        k = cloud_intrinsics(scan_path)
+        if k is not None:
+            return k, "estimated from the organised point cloud"
     return KINECT_V1, "preset kinect-v1 (default)"
 
 

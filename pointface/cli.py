@@ -71,6 +71,9 @@ def _fit_options(f):
                           "imcrop; default: the whole frame)."),
         click.option("--median", type=click.IntRange(0, 15), default=0, metavar="PX",
                      help="Median-filter the depth with this window (0 = off)."),
+        click.option("--depth-scale", type=click.FloatRange(min=0, min_open=True), default=None,
+                     metavar="UNITS", help="Depth units per metre in the file (default: mm for "
+                     "16-bit PNGs, detected for float arrays and point clouds; TUM RGB-D: 5000)."),
         click.option("--seed", type=int, default=0, help="Seed of the search methods."),
     ]
     for option in reversed(options):
@@ -90,13 +93,14 @@ def _parse_roi(text):
     return values
 
 
-def _preprocessing(near, far, band, roi, median):
+def _preprocessing(near, far, band, roi, median, depth_scale):
     from .depth import THESIS_BAND_MM, Preprocessing
 
     if band == "fixed":
         near = THESIS_BAND_MM[0] if near is None else near
         far = THESIS_BAND_MM[1] if far is None else far
-    return Preprocessing(near_mm=near, far_mm=far, roi=_parse_roi(roi), median_px=median)
+    return Preprocessing(near_mm=near, far_mm=far, roi=_parse_roi(roi), median_px=median,
+                         depth_scale=depth_scale)
 
 
 def _fit_settings(method, components, seed, **extra):
@@ -135,6 +139,14 @@ class Progress:
             self.bar = None
 
 
+def _bar(total, desc, quiet):
+    if quiet or not sys.stderr.isatty() or not total:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="scan", file=sys.stderr)
+
+
 def _write_json(path, data) -> None:
     """Strict JSON (NaN and infinities become null), written atomically."""
     from .fitting.result import finite
@@ -166,7 +178,7 @@ def cli():
 
 
 @cli.command(context_settings=CONTEXT)
-@click.argument("scan", type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("scans", nargs=-1, required=True, type=click.Path(path_type=Path))
 @_model_option
 @_fit_options
 @click.option("--expression/--no-expression", default=None,
@@ -189,11 +201,28 @@ def cli():
               help="Write --json (with status and reasons) also when no face was found or the "
                    "fit is implausible, and --mesh/--plot when there was a fit at all (the exit "
                    "status is still 3).")
+@click.option("--table", "table_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Many scans: write one row per scan (status, pose, coefficients, checks, "
+                   "timings, camera) to this .csv or .parquet table.")
+@click.option("--resume", is_flag=True,
+              help="With --table: keep the rows already there and fit only the other scans.")
+@click.option("--person-from-folder", is_flag=True,
+              help="With --table: fill the person column with each scan's folder name.")
+@click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,
+              help="Many scans: fit in this many local processes.")
+@click.option("--scheduler", metavar="ADDRESS", default=None,
+              help="Many scans: fit on a Dask cluster (tcp://host:8786, or local:N for N local "
+                   "worker processes; needs pip install 'pointface[dask]').")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars and no summary.")
-def fit(scan, model_path, intrinsics, method, components, near, far, band, roi, median, seed,
-        expression, landmarks, landmark_weight, evaluations, json_path, mesh, plot, keep_failed,
-        quiet):
-    """Find the face on one depth map and fit the morphable model to it.
+def fit(scans, model_path, intrinsics, method, components, near, far, band, roi, median,
+        depth_scale, seed, expression, landmarks, landmark_weight, evaluations, json_path, mesh, plot,
+        keep_failed, table_path, resume, person_from_folder, workers, scheduler, quiet):
+    """Find the face on depth maps and fit the morphable model to each.
+
+    One SCAN: the fit is printed (and written with --json/--mesh/--plot). Many SCANS (files,
+    folders searched recursively, or patterns like 'data/**/*.png'): one line per scan, or one
+    table row each with --table; finished rows are never lost (a journal beside the table),
+    --resume goes on where a run stopped, --workers/--scheduler fit in parallel.
 
     The face is found on the whole frame (a person with torso, chair and walls, or a tight
     crop): nose-tip candidates on smooth surfaces are each tried with several start rotations
@@ -209,6 +238,9 @@ def fit(scan, model_path, intrinsics, method, components, near, far, band, roi, 
     \b
     Examples:
       pointface fit data/kinect2-faces/person01_07.png
+      pointface fit 'data/**/*.png' --table fits.csv --person-from-folder --workers 2
+      pointface fit frames/ --table fits.parquet --resume --scheduler tcp://head:8786
+      pointface fit cloud.pcd                        an organised or unorganised point cloud
       pointface fit scan.png --model 01_MorphableModel.mat --components 10 \\
           --json fit.json --mesh fit.ply --plot fit.png
       pointface fit scan.npy --method crs2 --seed 3 --intrinsics 525,525,319.5,239.5
@@ -217,6 +249,20 @@ def fit(scan, model_path, intrinsics, method, components, near, far, band, roi, 
     import time
 
     start = time.perf_counter()
+    from .batch import expand_scans
+
+    paths = expand_scans(scans)
+    if table_path is not None or len(paths) != 1:
+        if json_path or mesh or plot or landmarks or keep_failed:
+            raise PointfaceError("--json, --mesh, --plot, --landmarks and --keep-failed are for one "
+                                 "scan; many scans go into --table")
+        _fit_batch(paths, table_path, model_path, intrinsics, _preprocessing(near, far, band, roi, median, depth_scale),
+                   _fit_settings(method, components, seed, expression=expression,
+                                 evaluations_per_phase=evaluations),
+                   resume=resume, person_from_folder=person_from_folder, workers=workers,
+                   scheduler=scheduler, quiet=quiet)
+        return
+    scan = paths[0]
     from .camera import resolve_intrinsics
     from .models import load_model
     from .pipeline import fit_file, load_landmarks
@@ -235,7 +281,7 @@ def fit(scan, model_path, intrinsics, method, components, near, far, band, roi, 
     progress = Progress(quiet)
     try:
         result, face = fit_file(scan, model, settings, intrinsics=k, intrinsics_source=k_source,
-                                preprocessing=_preprocessing(near, far, band, roi, median),
+                                preprocessing=_preprocessing(near, far, band, roi, median, depth_scale),
                                 progress=progress)
     finally:
         progress.close()
@@ -267,6 +313,55 @@ def fit(scan, model_path, intrinsics, method, components, near, far, band, roi, 
     if not quiet and str(json_path) != "-":
         _print_fit(result)
     result.raise_for_status()
+
+
+def _fit_batch(paths, table_path, model_path, intrinsics, preprocessing, settings, *, resume,
+               person_from_folder, workers, scheduler, quiet):
+    """Many scans: a line each, or rows of a table; exit 0 if any fitted, 3 if none had a
+    plausible face, 2 if none could be read."""
+    from .batch import check_table_path, fit_to_table
+    from .pipeline import fit_many
+
+    if not paths:
+        raise PointfaceError("no scans matched")
+    if table_path is not None:
+        check_table_path(table_path)
+    bar = _bar(len(paths), "fit", quiet)
+    statuses = []
+
+    def done(item):
+        if bar:
+            bar.update(1)
+        if table_path is None:  # (path, result, error) from fit_many
+            path, result, error = item
+            status = "error" if error else result.status
+            line = error or ("; ".join(result.reasons) if result.reasons else
+                             f"RMSE {result.metrics['rmse_mm']:.2f} mm, fit {result.timings['fit_s']:.2f} s")
+            click.echo(f"{path}: {status}: {line}")
+        else:  # a table row
+            status = item["status"]
+        statuses.append(status)
+
+    try:
+        if table_path is not None:
+            frame = fit_to_table(paths, table_path, model_path or "default", settings,
+                                 intrinsics_spec=intrinsics, preprocessing=preprocessing, workers=workers,
+                                 scheduler=scheduler, resume=resume, person_from_folder=person_from_folder,
+                                 on_done=done)
+            statuses = list(frame.status)
+        else:
+            fit_many(paths, model_path or "default", settings, intrinsics_spec=intrinsics,
+                     preprocessing=preprocessing, workers=workers, scheduler=scheduler, on_done=done)
+    finally:
+        if bar:
+            bar.close()
+    ok = sum(s == "ok" for s in statuses)
+    errors = sum(s == "error" for s in statuses)
+    if not quiet:
+        click.echo(f"fitted {ok} of {len(statuses)} scans ({len(statuses) - ok - errors} without a "
+                   f"plausible face, {errors} unreadable)" + (f"; table {table_path}" if table_path else ""))
+    if not ok:
+        sys.exit(EXIT_BAD_INPUT if errors == len(statuses) else EXIT_FIT_FAILED)
 
 
 def _print_fit(result):
@@ -432,7 +527,8 @@ def _open_gallery(db_path, create=False, readonly=True):
     return Gallery(path, create=create, readonly=readonly)
 
 
-def _acquisition(model_path, intrinsics, method, components, near, far, band, roi, median, seed):
+def _acquisition(model_path, intrinsics, method, components, near, far, band, roi, median,
+                 depth_scale, seed):
     """The fitting options of enrol/identify; None leaves the gallery's own setting in force."""
     from .depth import THESIS_BAND_MM
     from .recognition.workflow import Acquisition
@@ -442,15 +538,7 @@ def _acquisition(model_path, intrinsics, method, components, near, far, band, ro
         far = THESIS_BAND_MM[1] if far is None else far
     return Acquisition(model_path=model_path, method=method, components=components, near_mm=near,
                        far_mm=far, roi=_parse_roi(roi), median_px=median, intrinsics=intrinsics,
-                       seed=seed)
-
-
-def _bar(total, desc, quiet):
-    if quiet or not sys.stderr.isatty() or not total:
-        return None
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="scan", file=sys.stderr)
+                       depth_scale=depth_scale, seed=seed)
 
 
 @cli.command(context_settings=CONTEXT)
@@ -463,7 +551,7 @@ def _bar(total, desc, quiet):
               help="Fit scans in this many parallel processes.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 def enrol(person, scans, db_path, model_path, intrinsics, method, components, near, far, band,
-          roi, median, seed, workers, quiet):
+          roi, median, depth_scale, seed, workers, quiet):
     """Fit each scan and store the fits under PERSON in the gallery.
 
     Enrolment is all or nothing for the scans that fit: a scan that cannot be read is skipped,
@@ -492,7 +580,7 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
     try:
         report = enrol_files(gallery, person, scans,
                              _acquisition(model_path, intrinsics, method, components, near, far, band,
-                                          roi, median, seed),
+                                          roi, median, depth_scale, seed),
                              workers=workers, on_done=(lambda _: bar.update(1)) if bar else None)
     finally:
         if bar:
@@ -538,7 +626,7 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
               help="Fit probes in this many parallel processes.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 def identify(probes, db_path, model_path, intrinsics, method, components, near, far, band, roi,
-             median, seed, classifier, threshold, fuse, json_path, workers, quiet):
+             median, depth_scale, seed, classifier, threshold, fuse, json_path, workers, quiet):
     """Identify each probe scan as an enrolled person, or as unknown.
 
     Each probe is fitted with the gallery's settings; its identity coefficients (never the pose
@@ -569,7 +657,7 @@ def identify(probes, db_path, model_path, intrinsics, method, components, near, 
     try:
         answers = identify_files(gallery, probes,
                                  _acquisition(model_path, intrinsics, method, components, near, far,
-                                              band, roi, median, seed),
+                                              band, roi, median, depth_scale, seed),
                                  classifier=classifier, threshold=threshold, fuse=fuse,
                                  workers=workers, on_done=(lambda _: bar.update(1)) if bar else None)
     finally:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .camera import KINECT_V1, Intrinsics, backproject
+from .camera import Intrinsics, backproject
 from .errors import InputError
 
 MIN_VALID_PIXELS = 100
@@ -89,25 +89,41 @@ def check_depth_map(array, *, source: str = "<array>", intrinsics: Intrinsics | 
     return depth
 
 
-def load_depth(path, intrinsics: Intrinsics | None = None) -> DepthMap:
-    """Read a 16-bit PNG (mm, 0 = none), a .npy array or a .mat file holding one 2-D matrix.
+def load_depth(path, intrinsics: Intrinsics | None = None, *, depth_scale: float | None = None) -> DepthMap:
+    """Read a depth map: a 16-bit PNG (mm, 0 = none), a .npy array, a .mat file holding one 2-D
+    matrix, or a point cloud (.pcd, .ply; see pointcloud.py).
 
     intrinsics : the camera; None (default) takes the `scan.intrinsics.json` sidecar beside the
-        file when there is one (as the CLI does), else the Kinect v1 preset."""
+        file when there is one (as the CLI does), else an organised cloud's own (estimated from
+        its points), else the Kinect v1 preset
+    depth_scale : the file's depth units per metre (1000 for mm, 5000 for TUM's PNGs); None:
+        mm for integer images, metres or mm detected for float arrays and clouds
+    """
     from .safeio import MAX_SCAN_BYTES, regular_file
 
     path = regular_file(path, "depth map file", MAX_SCAN_BYTES)
+    if depth_scale is not None and not (np.isfinite(depth_scale) and depth_scale > 0):
+        raise InputError(f"depth scale {depth_scale!r}: must be a positive number of units per metre")
     if intrinsics is None:
         from .camera import resolve_intrinsics
 
         intrinsics, _ = resolve_intrinsics(None, path)
     suffix = path.suffix.lower()
-    if suffix == ".npy":
+    if suffix in (".pcd", ".ply"):
+        from .pointcloud import depth_from_points, read_cloud
+
+        points, size = read_cloud(path)
+        if depth_scale is not None:
+            points = points * (1000.0 / depth_scale)
+        raw, intrinsics = depth_from_points(points, size=size, intrinsics=intrinsics)
+    elif suffix == ".npy":
         raw = _read_npy(path)
     elif suffix == ".mat":
         raw = _read_mat(path)
     else:
         raw = _read_image(path)
+    if depth_scale is not None and suffix not in (".pcd", ".ply"):
+        raw = np.asarray(raw, dtype=np.float64) * (1000.0 / depth_scale)
     depth = check_depth_map(raw, source=str(path), intrinsics=intrinsics)
     if intrinsics.width is None or intrinsics.height is None:
         intrinsics = replace(intrinsics, width=depth.shape[1], height=depth.shape[0])
@@ -220,6 +236,7 @@ class Preprocessing:
     far_mm: float | None = None
     roi: tuple[int, int, int, int] | None = None
     median_px: int = 0
+    depth_scale: float | None = None  # the file's units per metre (load_depth); None: mm / detected
 
 
 THESIS_BAND_MM = (700.0, 800.0)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import replace
+from contextlib import contextmanager
 from functools import lru_cache
 from pathlib import Path
 
@@ -42,7 +43,7 @@ def fit_file(path, model: MorphableModel, options: FitOptions = FitOptions(), *,
     loading) and the face region it was fitted to (None when no face was found).
     """
     start = time.perf_counter()
-    depth = load_depth(path, intrinsics)
+    depth = load_depth(path, intrinsics, depth_scale=preprocessing.depth_scale)
     frame = preprocess(depth, preprocessing)
     result, face = fit_scan(frame, model, options, range_mm=band_range_mm(preprocessing),
                             progress=progress)
@@ -54,12 +55,28 @@ def fit_file(path, model: MorphableModel, options: FitOptions = FitOptions(), *,
 
 
 def fit_many(paths, model_path, options: FitOptions, *, intrinsics_spec, preprocessing,
-             workers: int = 1, on_done=None):
-    """Fit several scan files, in `workers` processes when > 1. Returns a list of
+             workers: int = 1, scheduler: str | None = None, on_done=None):
+    """Fit several scan files, in `workers` processes when > 1, or on a Dask cluster
+    (`scheduler`: "tcp://host:8786" or "local:N"; see `dask_client`). Returns a list of
     (path, FitResult or None, error message or None) in the order of `paths`; a FitResult may
-    still say that no face was found (`result.ok`)."""
+    still say that no face was found (`result.ok`). `on_done` gets each item as it finishes.
+
+    Each job carries the file's path and the settings only (a few hundred bytes); every worker
+    process loads the model once (`_cached_model`) however many scans it fits. On a cluster the
+    scan files must be readable by the workers under the same paths (a shared file system)."""
     jobs = [(str(p), model_path, options, intrinsics_spec, preprocessing) for p in paths]
     results = [None] * len(jobs)
+    if scheduler and jobs:
+        from dask.distributed import as_completed
+
+        with dask_client(scheduler) as client:
+            futures = client.map(_fit_job, jobs, pure=False)
+            index = {f.key: i for i, f in enumerate(futures)}
+            for future, item in as_completed(futures, with_results=True):
+                results[index[future.key]] = item
+                if on_done:
+                    on_done(item)
+        return results
     if workers > 1 and len(jobs) > 1:
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
@@ -75,6 +92,33 @@ def fit_many(paths, model_path, options: FitOptions, *, intrinsics_spec, preproc
             if on_done:
                 on_done(results[i])
     return results
+
+
+@contextmanager
+def dask_client(scheduler: str):
+    """A dask.distributed Client, closed afterwards: "local:N" starts (and then stops) N
+    single-threaded worker processes here; anything else is a scheduler's address."""
+    try:
+        from dask.distributed import Client, LocalCluster
+    except ImportError:
+        raise InputError("--scheduler needs Dask: pip install 'pointface[dask]'") from None
+    if scheduler.startswith("local:"):
+        try:
+            n = int(scheduler.split(":", 1)[1])
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise InputError(f"--scheduler {scheduler}: expected local:N with N >= 1")
+        with LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                          dashboard_address=None) as cluster, Client(cluster) as client:
+            yield client
+        return
+    try:
+        client = Client(scheduler, timeout=10)
+    except (OSError, TimeoutError) as exc:
+        raise InputError(f"--scheduler {scheduler}: cannot reach the Dask scheduler ({exc})") from None
+    with client:
+        yield client
 
 
 def _fit_job(job):

@@ -29,6 +29,7 @@ class Acquisition:
     roi: tuple | None = None
     median_px: int = 0
     intrinsics: str | None = None
+    depth_scale: float | None = None
     seed: int = 0
 
     def resolved(self, gallery: Gallery):
@@ -46,7 +47,8 @@ class Acquisition:
         if near is None and far is None and isinstance(stored.get("band"), list):
             near, far = stored["band"]
         options = FitOptions(method=method, components=components, seed=self.seed)
-        preprocessing = Preprocessing(near_mm=near, far_mm=far, roi=self.roi, median_px=self.median_px)
+        preprocessing = Preprocessing(near_mm=near, far_mm=far, roi=self.roi, median_px=self.median_px,
+                                      depth_scale=self.depth_scale)
         band = "auto" if near is None and far is None else [near, far]
         intrinsics = self.intrinsics or stored.get("intrinsics") or None
         settings = {"model_path": str(model_path), "method": method, "components": int(components),

@@ -1,0 +1,159 @@
+"""Many scans into one table: `pointface fit data/**/*.png --table fits.parquet`.
+
+Each finished fit is appended at once to a journal beside the table (`.NAME.journal.jsonl`, one
+JSON object per line, flushed per row), so a failing scan or a killed run loses no finished row;
+at the end the table (CSV, or Parquet when pyarrow is installed) is written atomically from the
+journal in the order the scans were given, and the journal removed. `resume` keeps the rows of
+an existing table and journal and fits only the scans without a row (scans that could not be
+read are tried again). Rows are the fit-table rows of dataset.py.
+"""
+from __future__ import annotations
+
+import glob
+import json
+import os
+from pathlib import Path
+
+from .errors import InputError
+
+TABLE_SUFFIXES = (".csv", ".parquet")
+
+
+def expand_scans(items) -> list[Path]:
+    """Files as given; folders searched recursively for scans; patterns (`*`, `?`, `[`, `**`)
+    expanded here too, for shells that pass them unexpanded. A name that matches nothing is kept
+    (it becomes a row saying the file was not found)."""
+    from .dataset import SCAN_SUFFIXES
+
+    suffixes = SCAN_SUFFIXES + (".mat", ".pcd", ".ply")
+    out = []
+    for item in map(str, items):
+        path = Path(item)
+        if path.is_dir():
+            out.extend(sorted(p for p in path.rglob("*") if p.suffix.lower() in suffixes and p.is_file()))
+        elif not path.exists() and any(c in item for c in "*?["):
+            out.extend(sorted(Path(p) for p in glob.glob(item, recursive=True)))
+        else:
+            out.append(path)
+    seen, unique = set(), []
+    for p in out:
+        if str(p) not in seen:
+            seen.add(str(p))
+            unique.append(p)
+    return unique
+
+
+def journal_path(table: Path) -> Path:
+    return table.with_name(f".{table.name}.journal.jsonl")
+
+
+def read_rows(table: Path) -> list[dict]:
+    """The rows of an existing table and of its journal (a torn last journal line is dropped)."""
+    rows = []
+    if table.exists():
+        frame = read_table(table)
+        rows.extend(frame.to_dict("records"))
+    journal = journal_path(table)
+    if journal.exists():
+        for line in journal.read_text(errors="replace").splitlines():
+            try:
+                rows.append(json.loads(line))
+            except ValueError:
+                pass  # the line a killed run was writing
+    return rows
+
+
+def read_table(path: Path):
+    import pandas as pd
+
+    try:
+        return pd.read_parquet(path) if path.suffix.lower() == ".parquet" else pd.read_csv(path)
+    except ImportError:
+        raise InputError(f"{path}: reading Parquet needs pyarrow (pip install 'pointface[parquet]')") from None
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: not a readable fit table ({exc.__class__.__name__})") from None
+
+
+def write_table(frame, path: Path) -> None:
+    """CSV or Parquet by the name, atomically (a temporary name with the same extension)."""
+    tmp = path.with_name(f".{path.stem}.part{path.suffix}")
+    try:
+        if path.suffix.lower() == ".parquet":
+            frame.to_parquet(tmp, index=False)
+        else:
+            frame.to_csv(tmp, index=False)
+        os.replace(tmp, path)
+    except ImportError:
+        raise InputError(f"{path}: writing Parquet needs pyarrow (pip install 'pointface[parquet]')") from None
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def check_table_path(path: Path) -> None:
+    if path.suffix.lower() not in TABLE_SUFFIXES:
+        raise InputError(f"{path}: a table is .csv or .parquet")
+    if path.suffix.lower() == ".parquet":
+        import importlib.util
+
+        if importlib.util.find_spec("pyarrow") is None:
+            raise InputError(f"{path}: writing Parquet needs pyarrow (pip install 'pointface[parquet]')") from None
+    if not path.resolve().parent.is_dir():
+        raise InputError(f"{path}: the folder to write into does not exist")
+
+
+def fit_to_table(paths, table, model_path="default", options=None, *, intrinsics_spec=None,
+                 preprocessing=None, workers: int = 1, scheduler: str | None = None,
+                 resume: bool = False, person_from_folder: bool = False, on_done=None):
+    """Fit every scan of `paths` into the table at `table`; returns the DataFrame written.
+
+    person_from_folder : the `person` column is each scan's parent folder name
+    on_done : called once per fitted (or failed) scan, e.g. a progress bar's update
+    """
+    import pandas as pd
+
+    from .dataset import fit_row
+    from .depth import Preprocessing
+    from .fitting import FitOptions
+    from .pipeline import fit_many
+
+    table = Path(table)
+    check_table_path(table)
+    paths = [Path(p) for p in paths]
+    previous = read_rows(table) if resume else []
+    if not resume and journal_path(table).exists():
+        journal_path(table).unlink()  # a fresh run: the old journal is not ours to continue
+    finished = {str(r["scan"]): r for r in previous if r.get("status") != "error"}
+    todo = [p for p in paths if str(p) not in finished]
+    journal = open(journal_path(table), "a", encoding="utf-8")
+
+    def record(item):
+        path, result, error = item
+        person = Path(path).parent.name if person_from_folder else None
+        row = fit_row(result, person=person, error=error, scan=str(path))
+        journal.write(json.dumps(_plain(row), allow_nan=False) + "\n")
+        journal.flush()
+        os.fsync(journal.fileno())
+        finished[str(path)] = row
+        if on_done:
+            on_done(row)
+
+    try:
+        fit_many(todo, model_path, options or FitOptions(components=20), intrinsics_spec=intrinsics_spec,
+                 preprocessing=preprocessing or Preprocessing(), workers=workers, scheduler=scheduler,
+                 on_done=record)
+    finally:
+        journal.close()
+    order = {str(p): i for i, p in enumerate(paths)}
+    rows = sorted(finished.values(), key=lambda r: order.get(str(r["scan"]), len(order)))
+    frame = pd.DataFrame(rows)
+    write_table(frame, table)
+    journal_path(table).unlink(missing_ok=True)
+    return frame
+
+
+def _plain(row: dict) -> dict:
+    """JSON-ready values (NaN -> None, numpy scalars -> Python)."""
+    from .fitting.result import finite
+
+    return finite(row)
