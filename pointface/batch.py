@@ -29,9 +29,9 @@ def expand_scans(items) -> list[Path]:
     out = []
     for item in map(str, items):
         path = Path(item)
-        if path.is_dir():
+        if os.path.isdir(path):  # os.path: False on any OSError (a name too long, ...)
             out.extend(sorted(p for p in path.rglob("*") if p.suffix.lower() in suffixes and p.is_file()))
-        elif not path.exists() and any(c in item for c in "*?["):
+        elif not os.path.exists(path) and any(c in item for c in "*?["):
             out.extend(sorted(Path(p) for p in glob.glob(item, recursive=True)))
         else:
             out.append(path)

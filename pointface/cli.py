@@ -35,11 +35,27 @@ class PointfaceGroup(click.Group):
 # ---- options shared by fit, enrol and identify ------------------------------------------------
 
 def _model_option(f):
+    """--model and --model-landmarks; the command gets one `model_path`: the path, or a
+    ModelSpec carrying the landmark override."""
+    import functools
+
+    @functools.wraps(f)
+    def command(*args, model_landmarks=None, **kwargs):
+        if model_landmarks is not None:
+            from .models import ModelSpec
+
+            kwargs["model_path"] = ModelSpec(str(kwargs.get("model_path") or "default"), str(model_landmarks))
+        return f(*args, **kwargs)
+
+    command = click.option("--model-landmarks", metavar="FILE.json", default=None,
+                           type=click.Path(dir_okay=False),
+                           help="Landmarks of the model ({\"nose_tip\": vertex index, ...}) instead "
+                                "of its own (the nose tip places the crop).")(command)
     return click.option("--model", "model_path", metavar="PATH", default=None,
                         help="Morphable model: BFM 2009 01_MorphableModel.mat, BFM 2017/2019 .h5, "
                              "an ICT-FaceKit FaceXModel/ folder, a pointface .npz, 'default' (the "
                              "shipped ICT-FaceKit subset: 20 identities, 3 blendshapes) or "
-                             "'procedural' (pointface's synthetic model).")(f)
+                             "'procedural' (pointface's synthetic model).")(command)
 
 
 def _fit_options(f):
@@ -570,9 +586,11 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
     from .recognition.gallery import printable
     from .recognition.workflow import enrol_files
 
-    if not any(Path(p).is_file() for p in scans):  # nothing to enrol: do not create a gallery
+    import os
+
+    if not any(os.path.isfile(p) for p in scans):  # nothing to enrol: do not create a gallery
         for p in scans:
-            click.echo(f"pointface: skipped {p}: {'not a regular file' if Path(p).exists() else 'file not found'}",
+            click.echo(f"pointface: skipped {p}: {'not a regular file' if os.path.exists(p) else 'file not found'}",
                        err=True)
         raise PointfaceError(f"no scan of {printable(person)} could be read; gallery unchanged")
     gallery = _open_gallery(db_path, create=True, readonly=False)

@@ -112,3 +112,59 @@ def test_procedural_model_is_deterministic_and_cached(procedural_model):
     # ears and neck exist, so the crop matters
     assert procedural_model.regions["ears"].any() and not (procedural_model.regions["crop"]
                                                           & procedural_model.regions["ears"]).any()
+
+
+def _face_in_bfm2009_layout(path, *, unit_per_mm=1000.0, reverse=False, scaled_basis=False):
+    """The packaged default face (a real face, 11,248 vertices) written in the BFM 2009 layout:
+    a vertex count for which BFM's landmark table (nose tip 8319, ...) is wrong."""
+    face = load_model("default")
+    n, k = face.n_vertices, 8
+    tl = face.triangles[:, [0, 2, 1]] if not reverse else face.triangles  # BFM winds the other way
+    pc = face.basis[:, :k] * (face.sigma[:k] if scaled_basis else 1.0)
+    scipy.io.savemat(path, {"shapeMU": (face.mean.reshape(-1, 1) * unit_per_mm).astype(np.float32),
+                            "shapePC": pc.astype(np.float32),
+                            "shapeEV": (face.sigma[:k] * 1000).reshape(-1, 1).astype(np.float32),
+                            "tl": (tl + 1).astype(np.float64)})
+    return face
+
+
+def test_a_derivative_in_the_bfm_layout_gets_its_own_landmarks_units_and_winding(tmp_path):
+    face = _face_in_bfm2009_layout(tmp_path / "mm.mat", unit_per_mm=1.0, reverse=True)
+    model = load_model(tmp_path / "mm.mat")
+    notes = " ".join(model.notes)
+    assert "units" in notes and "x1000" in notes  # millimetres where BFM has micrometres
+    assert "winding" in notes
+    assert "dropped" in notes and "nose tip found geometrically" in notes  # 8319 is not the nose here
+    assert np.linalg.norm(model.mean[model.nose_tip] - face.mean[face.nose_tip]) < 10
+    assert np.allclose(model.mean, face.mean, atol=0.01)
+    assert np.array_equal(model.triangles, face.triangles)  # flipped back to face outward
+    assert model.regions["crop"].sum() > 3000  # the crop follows the right nose tip
+
+
+def test_a_scaled_basis_is_reexpressed_and_the_override_wins(tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from pointface.cli import cli
+
+    face = _face_in_bfm2009_layout(tmp_path / "scaled.mat", scaled_basis=True)
+    model = load_model(tmp_path / "scaled.mat")
+    assert _orthonormal(model)
+    mixed = face.basis[:, :4] @ np.array([[1, 0.5, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0.2], [0, 0, 0, 1]])
+    np.savez(tmp_path / "mixed.npz", mean=face.mean, basis=mixed, sigma=face.sigma[:4],
+             triangles=face.triangles, landmark_names=np.array(["nose_tip"]),
+             landmark_index=np.array([face.nose_tip]))
+    mixed_model = load_model(tmp_path / "mixed.npz")
+    assert _orthonormal(mixed_model) and any("re-expressed" in n for n in mixed_model.notes)
+    span = mixed * face.sigma[:4]  # the same space of faces
+    residual = span - mixed_model.basis @ (mixed_model.basis.T @ span)
+    assert np.abs(residual).max() < 1e-6
+    (tmp_path / "marks.json").write_text(json.dumps({"nose_tip": int(face.nose_tip), "eye_inner_left": 5}))
+    again = load_model(tmp_path / "scaled.mat", landmarks=tmp_path / "marks.json")
+    assert again.landmarks == {"nose_tip": face.nose_tip, "eye_inner_left": 5}
+    (tmp_path / "bad.json").write_text(json.dumps({"nose_tip": 10 ** 7}))
+    with pytest.raises(ModelError, match="not a vertex index"):
+        load_model(tmp_path / "scaled.mat", landmarks=tmp_path / "bad.json")
+    out = CliRunner().invoke(cli, ["model", "info", str(tmp_path / "scaled.mat")])
+    assert out.exit_code == 0 and "corrections" in out.output

@@ -3,13 +3,14 @@ from __future__ import annotations
 
 import zipfile
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from ..errors import ModelError
 from .base import MorphableModel, validated, with_default_regions
 
-__all__ = ["MorphableModel", "load_model", "procedural_model", "DEFAULT_MODEL", "PROCEDURAL_MODEL"]
+__all__ = ["MorphableModel", "ModelSpec", "load_model", "procedural_model", "DEFAULT_MODEL", "PROCEDURAL_MODEL"]
 
 # "default": a real face model shipped with the package (the skin of ICT-FaceKit's neutral face
 # and 20 identity modes, MIT; scripts/make_ict_subset.py), so that a real frame fits out of the
@@ -19,10 +20,36 @@ PROCEDURAL_MODEL = "procedural"
 PACKAGED_DEFAULT = Path(__file__).resolve().parents[1] / "data" / "ict-face20.npz"
 
 
-def load_model(path=None) -> MorphableModel:
-    """Load a model by path: a BFM 2009 `.mat`, a statismo `.h5` (BFM 2017/2019), an ICT-FaceKit
-    `FaceXModel/` folder, a pointface `.npz`, None / "default" for the packaged ICT-FaceKit subset,
-    or "procedural" for pointface's synthetic model."""
+class ModelSpec(NamedTuple):
+    """A model file and an optional landmark override (a JSON file of name -> vertex index)."""
+    path: str
+    landmarks: str | None = None
+
+    def __str__(self):
+        return self.path if self.landmarks is None else f"{self.path} (landmarks {self.landmarks})"
+
+
+def load_model(path=None, *, landmarks=None) -> MorphableModel:
+    """Load a model by path: a BFM 2009 `.mat` (or its face3d / 3DDFA `BFM.mat` and
+    Deep3DFaceRecon `BFM_model_front.mat` derivatives), a statismo `.h5` (BFM 2017/2019), a FLAME
+    `.pkl`, an ICT-FaceKit `FaceXModel/` folder, a pointface `.npz`, None / "default" for the
+    packaged ICT-FaceKit subset, or "procedural" for pointface's synthetic model. A ModelSpec
+    carries its own landmarks.
+
+    Files are checked and, where the layout allows, corrected (models/conform.py: units, winding,
+    basis, landmarks), each correction noted in `model.notes`. `landmarks`: a dict or a JSON
+    file of name -> vertex index that replaces the model's own."""
+    if isinstance(path, ModelSpec):
+        path, landmarks = path.path, landmarks or path.landmarks
+    if landmarks is not None and not isinstance(landmarks, dict):
+        landmarks = _landmark_file(landmarks)
+    if landmarks is not None:
+        from dataclasses import replace
+
+        from .conform import conform
+
+        model = load_model(path)
+        return with_default_regions(replace(conform(model, str(path), landmarks), regions={}))
     if path is None or str(path) == DEFAULT_MODEL:
         return with_default_regions(_from_npz(PACKAGED_DEFAULT, source=DEFAULT_MODEL))
     if str(path) == PROCEDURAL_MODEL:
@@ -37,8 +64,18 @@ def load_model(path=None) -> MorphableModel:
             from . import ict
             model = ict.load(path)
         elif path.suffix.lower() == ".mat":
-            from . import bfm2009
-            model = bfm2009.load(path)
+            from . import bfm2009, derivatives
+
+            variables = derivatives.mat_variables(path)
+            if "model" in variables:
+                model = derivatives.load_face3d(path)
+            elif "meanshape" in variables and "idBase" in variables:
+                model = derivatives.load_deep3d(path)
+            else:
+                model = bfm2009.load(path)
+        elif path.suffix.lower() == ".pkl":
+            from . import derivatives
+            model = derivatives.load_flame(path)
         elif path.suffix.lower() in (".h5", ".hdf5"):
             from . import statismo
             model = statismo.load(path)
@@ -48,14 +85,27 @@ def load_model(path=None) -> MorphableModel:
             except (KeyError, zipfile.BadZipFile) as exc:
                 raise ModelError(f"{path}: not a pointface .npz model ({exc.__class__.__name__}: {exc})") from None
         else:
-            raise ModelError(f"{path}: unknown model layout (expected .mat, .h5, .npz or an ICT folder)")
+            raise ModelError(f"{path}: unknown model layout (expected .mat, .h5, .pkl (FLAME), .npz or "
+                             "an ICT folder)")
     except (ValueError, TypeError, IndexError, KeyError, OSError) as exc:
         # a layout's loader met something its documentation does not allow (a word where a
         # vertex index should be, text that is not UTF-8, a string for the mean, ...)
         what = str(exc).splitlines()[0][:160] if str(exc) else ""
         raise ModelError(f"{path}: malformed model file ({exc.__class__.__name__}"
                          + (f": {what}" if what else "") + ")") from None
-    return with_default_regions(validated(model, str(path)))
+    from .conform import conform
+
+    return with_default_regions(conform(validated(model, str(path)), str(path)))
+
+
+def _landmark_file(path) -> dict:
+    from ..safeio import read_json
+
+    data = read_json(path, "landmark file")
+    if not isinstance(data, dict) or not all(isinstance(v, int) and not isinstance(v, bool)
+                                             for v in data.values()):
+        raise ModelError(f"{path}: expected {{\"nose_tip\": vertex index, ...}}")
+    return {str(k): int(v) for k, v in data.items()}
 
 
 def procedural_model() -> MorphableModel:

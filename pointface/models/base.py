@@ -39,6 +39,7 @@ class MorphableModel:
     expression_names: tuple = ()
     expression_kind: str = "pca"  # "pca" (Gaussian, +-3 sigma) or "blendshape" (weights 0..1)
     source: str = "<memory>"
+    notes: tuple = ()  # what was found and corrected when it was loaded (models/conform.py)
 
     @property
     def n_vertices(self) -> int:
@@ -96,6 +97,7 @@ class MorphableModel:
             "landmarks": {k: int(v) for k, v in self.landmarks.items()},
             "regions": {k: int(np.count_nonzero(v)) for k, v in self.regions.items()},
             "extent_mm": [round(float(x), 1) for x in np.ptp(self.mean, axis=0)],
+            "corrections": list(self.notes) or ["none needed"],
         }
 
 

@@ -49,7 +49,8 @@ CREATE TABLE IF NOT EXISTS identifiers (
     name TEXT PRIMARY KEY, key TEXT NOT NULL, params TEXT NOT NULL, arrays BLOB NOT NULL);
 """
 # The settings a gallery records at its first enrolment and checks every later fit against.
-SETTING_KEYS = ("model_path", "model_fingerprint", "method", "components", "band")
+SETTING_KEYS = ("model_path", "model_fingerprint", "method", "components", "band", "intrinsics",
+                "model_landmarks")
 BUSY_TIMEOUT_S = 30.0
 
 
@@ -292,7 +293,9 @@ class Gallery:
                                f"({stored['model_fingerprint']}), not {settings.get('model_path')} "
                                f"({settings.get('model_fingerprint')}); pass --model "
                                f"{stored['model_path']}{hint}")
-        for key, option in (("method", "--method"), ("components", "--components"), ("band", "--band/--near/--far")):
+        for key, option in (("method", "--method"), ("components", "--components"),
+                            ("band", "--band/--near/--far"), ("intrinsics", "--intrinsics"),
+                            ("model_landmarks", "--model-landmarks")):
             if key in stored and key in settings and stored[key] != settings[key]:
                 raise GalleryError(f"{self.path}: the gallery's fits were made with {key} "
                                    f"{stored[key]}, not {settings[key]}; leave {option} out to use "

@@ -6,6 +6,7 @@ components, band, intrinsics option), so that enrolled and probe fits compare.
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,8 +39,13 @@ class Acquisition:
         from ..depth import Preprocessing
         from ..fitting import DEFAULT_METHOD, FitOptions, default_components
 
+        from ..models import ModelSpec
+
         stored = gallery.settings()
         model_path = self.model_path or stored.get("model_path") or "default"
+        if not isinstance(model_path, ModelSpec) and stored.get("model_landmarks") and not self.model_path:
+            model_path = ModelSpec(str(model_path), stored["model_landmarks"])
+        landmarks = model_path.landmarks if isinstance(model_path, ModelSpec) else None
         method = self.method or stored.get("method") or DEFAULT_METHOD
         components = (self.components if self.components is not None
                       else stored.get("components") or default_components(method))
@@ -51,8 +57,9 @@ class Acquisition:
                                       depth_scale=self.depth_scale)
         band = "auto" if near is None and far is None else [near, far]
         intrinsics = self.intrinsics or stored.get("intrinsics") or None
-        settings = {"model_path": str(model_path), "method": method, "components": int(components),
-                    "band": band, "intrinsics": intrinsics or "auto"}
+        settings = {"model_path": str(getattr(model_path, "path", model_path)), "method": method,
+                    "components": int(components), "band": band, "intrinsics": intrinsics or "auto",
+                    "model_landmarks": landmarks}
         return model_path, options, preprocessing, settings, intrinsics
 
 
@@ -109,8 +116,8 @@ def enrol_files(gallery: Gallery, person: str, paths, acquisition: Acquisition =
     report = EnrolReport(person)
     todo, shas = [], {}
     for path in map(Path, paths):
-        if not path.is_file():
-            report.skipped.append((str(path), "file not found" if not path.exists() else "not a regular file"))
+        if not os.path.isfile(path):  # os.path: False on any OSError (a name too long, ...)
+            report.skipped.append((str(path), "not a regular file" if os.path.exists(path) else "file not found"))
             continue
         sha = file_sha256(path)
         if gallery.has_scan(person, sha) or sha in shas.values():
