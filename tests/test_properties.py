@@ -33,20 +33,25 @@ def _intrinsics_like():
         lambda changes: {**base, **changes})
 
 
+def _read_or_refused(reader, path, content):
+    """reader(path) of a file holding `content`: its result, or None after a one-line
+    InputError naming the file (anything else fails the test)."""
+    path.write_bytes(content if isinstance(content, bytes) else content.encode())
+    try:
+        return reader(path)
+    except InputError as exc:
+        assert str(exc).startswith(str(path)) and "\n" not in str(exc)
+        return None
+
+
 @FAST
 @given(content=st.one_of(st.binary(max_size=200), json_values.map(json.dumps),
                          _intrinsics_like().map(lambda d: json.dumps(d, allow_nan=True))))
 def test_any_intrinsics_file_is_read_or_refused(tmp_path, content):
     from pointface.camera import load_intrinsics_json
 
-    path = tmp_path / "k.json"
-    path.write_bytes(content if isinstance(content, bytes) else content.encode())
-    try:
-        k = load_intrinsics_json(path)
-    except InputError as exc:
-        assert str(exc).startswith(str(path)) and "\n" not in str(exc)
-        return
-    assert k.fx > 0 and k.fy > 0 and np.isfinite([k.fx, k.fy, k.cx, k.cy]).all()
+    k = _read_or_refused(load_intrinsics_json, tmp_path / "k.json", content)
+    assert k is None or k.fx > 0 and k.fy > 0 and np.isfinite([k.fx, k.fy, k.cx, k.cy]).all()
 
 
 @FAST
@@ -54,14 +59,8 @@ def test_any_intrinsics_file_is_read_or_refused(tmp_path, content):
 def test_any_landmark_file_is_read_or_refused(tmp_path, content):
     from pointface.pipeline import load_landmarks
 
-    path = tmp_path / "points.json"
-    path.write_bytes(content if isinstance(content, bytes) else content.encode())
-    try:
-        points = load_landmarks(path)
-    except InputError as exc:
-        assert "\n" not in str(exc)
-        return
-    assert all(np.isfinite(p).all() for p in points.values())
+    points = _read_or_refused(load_landmarks, tmp_path / "points.json", content)
+    assert points is None or all(np.isfinite(p).all() for p in points.values())
 
 
 @FAST
