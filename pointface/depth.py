@@ -43,6 +43,12 @@ class DepthMap:
         v, u = np.nonzero(self.valid)
         return backproject(self.intrinsics, u, v, self.depth_mm[v, u])
 
+    def to_point_cloud(self):
+        """The valid pixels as an Open3D PointCloud (camera frame, mm)."""
+        import open3d as o3d
+
+        return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.points()))
+
     def crop(self, x: int, y: int, w: int, h: int) -> "DepthMap":
         """The sub-image of columns x..x+w and rows y..y+h; the principal point moves with it."""
         return DepthMap(self.depth_mm[y:y + h, x:x + w].copy(), self.intrinsics.shifted(x, y, w, h),

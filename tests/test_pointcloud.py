@@ -71,3 +71,16 @@ def test_depth_scale_reads_pngs_in_other_units(tmp_path, synthetic_scan):
     assert np.allclose(frame.depth_mm, scan)
     out = CliRunner().invoke(cli, ["fit", str(tum), "--depth-scale", "0"])
     assert out.exit_code == 2
+
+
+def test_open3d_geometry_out_and_library_defaults_match_the_cli(synthetic_scan, procedural_model):
+    from pointface import FitOptions, fit, fitted_triangle_mesh
+    from pointface.depth import DepthMap
+
+    scan, _ = synthetic_scan
+    frame = DepthMap(scan.astype(float), KINECT_V1)
+    assert len(frame.to_point_cloud().points) == int((scan > 0).sum())
+    result = fit(frame, procedural_model, FitOptions())
+    assert len(result.shape_coefficients) == 20  # the CLI's default for gauss-newton
+    mesh = fitted_triangle_mesh(result, procedural_model)
+    assert len(mesh.vertices) == procedural_model.n_vertices and mesh.has_vertex_normals()

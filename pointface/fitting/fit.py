@@ -44,6 +44,10 @@ def fit_scan(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOp
     """`fit`, also returning the face region it fitted (None when no face was found)."""
     if options.method not in METHODS:
         raise InputError(f"method {options.method!r}: choose one of {', '.join(METHODS)}")
+    if options.components is None:  # the one default, shared with the CLI
+        from .result import default_components
+
+        options = replace(options, components=default_components(options.method))
     if options.components < 0:
         raise InputError(f"components must be >= 0, got {options.components}")
     if options.expression is None:
@@ -142,6 +146,18 @@ def fitted_mesh(result: FitResult, model: MorphableModel) -> tuple[np.ndarray, n
     """The fitted instance in the camera frame (mm): vertices (n, 3) and the model's triangles."""
     shape = model.instance(result.shape_coefficients, result.expression_coefficients or None)
     return result.pose.apply(shape), model.triangles
+
+
+def fitted_triangle_mesh(result: FitResult, model: MorphableModel):
+    """The fitted instance as an Open3D TriangleMesh (camera frame, mm, with vertex normals),
+    ready for o3d.visualization.draw_geometries or registration against the scan's cloud."""
+    import open3d as o3d
+
+    vertices, triangles = fitted_mesh(result, model)
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices),
+                                     o3d.utility.Vector3iVector(triangles.astype(np.int32)))
+    mesh.compute_vertex_normals()
+    return mesh
 
 
 def fitted_depth(scan: DepthMap, model: MorphableModel, result: FitResult) -> np.ndarray:

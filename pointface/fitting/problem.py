@@ -36,7 +36,10 @@ class FitProblem:
         remap[crop] = np.arange(len(crop))
         self.triangles = remap[model.triangles[keep]].astype(np.int32)
         self.vertex_normals = VertexNormals(self.triangles, len(crop))
-        self.components = min(int(options.components), model.n_components)
+        from .result import default_components
+
+        wanted = default_components(options.method) if options.components is None else options.components
+        self.components = min(int(wanted), model.n_components)
         self.n_expressions = model.n_expressions if options.expression else 0
         self.mean = model.mean[crop]
         self.shape_block = model.component_block(self.components, crop) * model.sigma[:self.components]

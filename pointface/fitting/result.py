@@ -22,7 +22,8 @@ class FitOptions:
     """Every choice a fit makes, with the thesis's defaults.
 
     method : one of METHODS
-    components : how many shape components to fit (the first N, in the model's order)
+    components : how many shape components to fit (the first N, in the model's order); None:
+        `default_components(method)`, 20 for gauss-newton and 10 for the searches, as in the CLI
     expression : also fit the model's expression coefficients (kept out of identity); None:
         whenever the model has them and the method is gauss-newton (real faces smile, blink and
         open their mouths: on real Kinect v2 frames fitting them moves the nose 4-10 mm nearer
@@ -41,7 +42,7 @@ class FitOptions:
     """
 
     method: str = DEFAULT_METHOD
-    components: int = 10
+    components: int | None = None
     expression: bool | None = None
     evaluations_per_phase: int = 250
     phases: tuple = ("pose", "shape", "pose", "shape")
