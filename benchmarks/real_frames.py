@@ -68,7 +68,8 @@ def fit_frames(model, frames):
             row["candidate_px"] = float(np.hypot(cu - tu, cv - tv))
             row["candidate_mm"] = row["candidate_px"] * z / k.fx
         if result.shape_coefficients:
-            vertices = result.pose.apply(model.instance(result.shape_coefficients))
+            vertices = result.pose.apply(model.instance(result.shape_coefficients,
+                                                        result.expression_coefficients or None))
             for name in NAMES:
                 target = labelled_point(depth, labels[name])
                 if target is not None and name in model.landmarks:
