@@ -154,3 +154,17 @@ def test_a_flame_pickle_that_would_run_code_is_refused(tmp_path, face):
     with pytest.raises(ModelError, match="refused to build posix.system|refused to build os.system"):
         load_model(tmp_path / "evil.pkl")
     assert not os.path.exists(marker)
+
+
+@pytest.mark.parametrize("layout", ["bfm2009", "face3d", "deep3d", "statismo", "flame", "npz"])
+def test_every_layout_written_by_export_loads_back_as_the_same_faces(tmp_path, face, layout):
+    from pointface.models.export import write_layout
+
+    suffix = {"statismo": ".h5", "flame": ".pkl", "npz": ".npz"}.get(layout, ".mat")
+    model = load_model(write_layout(face, tmp_path / f"m{suffix}", layout))
+    assert np.allclose(model.mean, face.mean, atol=0.05)
+    alpha = np.linspace(-2, 2, face.n_components)
+    target = face.instance(alpha)
+    coeffs = model.basis.T @ (target - model.mean).ravel() / model.sigma
+    assert np.abs(model.instance(coeffs) - target).max() < 0.05
+    assert np.linalg.norm(model.mean[model.nose_tip] - face.mean[face.nose_tip]) < 5.0

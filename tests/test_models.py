@@ -134,11 +134,35 @@ def test_a_derivative_in_the_bfm_layout_gets_its_own_landmarks_units_and_winding
     notes = " ".join(model.notes)
     assert "units" in notes and "x1000" in notes  # millimetres where BFM has micrometres
     assert "winding" in notes
-    assert "dropped" in notes and "nose tip found geometrically" in notes  # 8319 is not the nose here
+    assert "found geometrically" in notes  # BFM's table (nose tip 8319) is not for this mesh
     assert np.linalg.norm(model.mean[model.nose_tip] - face.mean[face.nose_tip]) < 10
     assert np.allclose(model.mean, face.mean, atol=0.01)
     assert np.array_equal(model.triangles, face.triangles)  # flipped back to face outward
     assert model.regions["crop"].sum() > 3000  # the crop follows the right nose tip
+
+
+def test_a_landmark_table_of_another_mesh_is_dropped(tmp_path):
+    from pointface.models.conform import conform
+
+    face = load_model("default")
+    wrong = MorphableModel(**{**face.__dict__, "landmarks": {"nose_tip": 8319, "eye_outer_left": 5}})
+    model = conform(wrong, "test")
+    assert set(model.landmarks) == {"nose_tip"}
+    assert np.linalg.norm(model.mean[model.nose_tip] - face.mean[face.nose_tip]) < 5
+    assert any("dropped" in n for n in model.notes)
+
+
+def test_forcing_a_layout(tmp_path):
+    face = load_model("default")
+    np.savez(tmp_path / "model.bin", mean=face.mean, basis=face.basis, sigma=face.sigma,
+             triangles=face.triangles, landmark_names=np.array(["nose_tip"]),
+             landmark_index=np.array([face.nose_tip]))
+    (tmp_path / "model.bin.npz").rename(tmp_path / "model.weights")
+    with pytest.raises(ModelError, match="unknown model layout"):
+        load_model(tmp_path / "model.weights")
+    assert load_model(tmp_path / "model.weights", layout="npz").n_vertices == face.n_vertices
+    with pytest.raises(ModelError, match="choose one of"):
+        load_model(tmp_path / "model.weights", layout="nonsense")
 
 
 def test_a_scaled_basis_is_reexpressed_and_the_override_wins(tmp_path):

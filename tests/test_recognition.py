@@ -95,7 +95,7 @@ def _result(coefficients, fingerprint="abc", status="ok"):
 
 
 SETTINGS = {"model_path": "default", "model_fingerprint": "abc", "method": "gauss-newton",
-            "components": 3, "band": "auto"}
+            "components": 3, "band": "auto", "intrinsics": "auto"}
 
 
 def test_gallery_transactions_duplicates_and_settings_checks(tmp_path):
@@ -116,6 +116,8 @@ def test_gallery_transactions_duplicates_and_settings_checks(tmp_path):
         g.check_settings({**SETTINGS, "components": 10})
     with pytest.raises(GalleryError, match="band auto"):
         g.check_settings({**SETTINGS, "band": [700, 800]})
+    with pytest.raises(GalleryError, match="intrinsics auto, not kinect-v2; leave --intrinsics out"):
+        g.check_settings({**SETTINGS, "intrinsics": "kinect-v2"})
     assert [p for p, _ in g.people()] == ["alice"]  # the refused enrolments left nothing behind
     X, y, w = g.samples()
     assert X.shape == (2, 3) and list(y) == ["alice", "alice"] and np.all((w > 0) & (w <= 1))

@@ -29,7 +29,7 @@ class ModelSpec(NamedTuple):
         return self.path if self.landmarks is None else f"{self.path} (landmarks {self.landmarks})"
 
 
-def load_model(path=None, *, landmarks=None) -> MorphableModel:
+def load_model(path=None, *, landmarks=None, layout: str | None = None) -> MorphableModel:
     """Load a model by path: a BFM 2009 `.mat` (or its face3d / 3DDFA `BFM.mat` and
     Deep3DFaceRecon `BFM_model_front.mat` derivatives), a statismo `.h5` (BFM 2017/2019), a FLAME
     `.pkl`, an ICT-FaceKit `FaceXModel/` folder, a pointface `.npz`, None / "default" for the
@@ -38,7 +38,8 @@ def load_model(path=None, *, landmarks=None) -> MorphableModel:
 
     Files are checked and, where the layout allows, corrected (models/conform.py: units, winding,
     basis, landmarks), each correction noted in `model.notes`. `landmarks`: a dict or a JSON
-    file of name -> vertex index that replaces the model's own."""
+    file of name -> vertex index that replaces the model's own. `layout`: force one of
+    registry.LAYOUTS (by name) instead of recognising the file."""
     if isinstance(path, ModelSpec):
         path, landmarks = path.path, landmarks or path.landmarks
     if landmarks is not None and not isinstance(landmarks, dict):
@@ -48,7 +49,7 @@ def load_model(path=None, *, landmarks=None) -> MorphableModel:
 
         from .conform import conform
 
-        model = load_model(path)
+        model = load_model(path, layout=layout)
         return with_default_regions(replace(conform(model, str(path), landmarks), regions={}))
     if path is None or str(path) == DEFAULT_MODEL:
         return with_default_regions(_from_npz(PACKAGED_DEFAULT, source=DEFAULT_MODEL))
@@ -59,34 +60,10 @@ def load_model(path=None, *, landmarks=None) -> MorphableModel:
         raise ModelError(f"{path}: model file not found")
     if not path.is_dir() and not path.is_file():
         raise ModelError(f"{path}: not a regular file (a pipe or a device), expected a model")
-    try:
-        if path.is_dir():
-            from . import ict
-            model = ict.load(path)
-        elif path.suffix.lower() == ".mat":
-            from . import bfm2009, derivatives
+    from .registry import find_layout
 
-            variables = derivatives.mat_variables(path)
-            if "model" in variables:
-                model = derivatives.load_face3d(path)
-            elif "meanshape" in variables and "idBase" in variables:
-                model = derivatives.load_deep3d(path)
-            else:
-                model = bfm2009.load(path)
-        elif path.suffix.lower() == ".pkl":
-            from . import derivatives
-            model = derivatives.load_flame(path)
-        elif path.suffix.lower() in (".h5", ".hdf5"):
-            from . import statismo
-            model = statismo.load(path)
-        elif path.suffix.lower() == ".npz":
-            try:
-                model = _from_npz(path, source=str(path))
-            except (KeyError, zipfile.BadZipFile) as exc:
-                raise ModelError(f"{path}: not a pointface .npz model ({exc.__class__.__name__}: {exc})") from None
-        else:
-            raise ModelError(f"{path}: unknown model layout (expected .mat, .h5, .pkl (FLAME), .npz or "
-                             "an ICT folder)")
+    try:
+        model = find_layout(path, layout).load(path)
     except (ValueError, TypeError, IndexError, KeyError, OSError) as exc:
         # a layout's loader met something its documentation does not allow (a word where a
         # vertex index should be, text that is not UTF-8, a string for the mean, ...)
@@ -96,6 +73,14 @@ def load_model(path=None, *, landmarks=None) -> MorphableModel:
     from .conform import conform
 
     return with_default_regions(conform(validated(model, str(path)), str(path)))
+
+
+def load_npz(path: Path) -> MorphableModel:
+    """A pointface .npz model file (plain arrays; allow_pickle=False)."""
+    try:
+        return _from_npz(path, source=str(path))
+    except (KeyError, zipfile.BadZipFile) as exc:
+        raise ModelError(f"{path}: not a pointface .npz model ({exc.__class__.__name__}: {exc})") from None
 
 
 def _landmark_file(path) -> dict:

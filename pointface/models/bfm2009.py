@@ -13,6 +13,7 @@ LANDMARKS = {"nose_tip": 8319, "eye_outer_right": 2088, "eye_outer_left": 14472,
              "eye_inner_right": 5959, "eye_inner_left": 10603,
              "mouth_right": 5006, "mouth_left": 11714}
 UM_PER_MM = 1000.0
+BFM2009_VERTICES = 53490
 
 
 def load(path: Path) -> MorphableModel:
@@ -48,7 +49,9 @@ def load(path: Path) -> MorphableModel:
         seg = np.asarray(data["segbin"]).astype(bool)
         for i, name in enumerate(["nose", "eyes", "mouth", "rest"][:seg.shape[1]]):
             regions[name] = seg[:, i]
-    landmarks = {k: v for k, v in LANDMARKS.items() if v < n}
+    # The index table belongs to the 53,490-vertex mesh only (conform.py also checks that its
+    # nose tip is the face's most prominent point); other meshes get their nose tip from geometry.
+    landmarks = dict(LANDMARKS) if n == BFM2009_VERTICES else {}
     return MorphableModel(
         name="BFM 2009", mean=mu.reshape(n, 3) / UM_PER_MM, basis=basis, sigma=sigma,
         # BFM's winding is opposite to OpenGL's front faces: flip it so normals point outward.

@@ -56,7 +56,8 @@ class Acquisition:
         preprocessing = Preprocessing(near_mm=near, far_mm=far, roi=self.roi, median_px=self.median_px,
                                       depth_scale=self.depth_scale)
         band = "auto" if near is None and far is None else [near, far]
-        intrinsics = self.intrinsics or stored.get("intrinsics") or None
+        stored_intrinsics = stored.get("intrinsics")
+        intrinsics = self.intrinsics or (None if stored_intrinsics in (None, "auto") else stored_intrinsics)
         settings = {"model_path": str(getattr(model_path, "path", model_path)), "method": method,
                     "components": int(components), "band": band, "intrinsics": intrinsics or "auto",
                     "model_landmarks": landmarks}
