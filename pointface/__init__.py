@@ -22,7 +22,7 @@ _API = {
     "fitted_mesh": "fitting", "fitted_triangle_mesh": "fitting", "fitted_depth": "fitting",
     "fit_file": "pipeline", "fit_many": "pipeline", "load_landmarks": "pipeline",
     "from_open3d": "pointcloud",
-    "person_frames": "dataset", "fit_dataset": "dataset", "fit_row": "dataset",
+    "person_frames": "dataset", "fit_dataset": "dataset", "fit_row": "dataset", "to_frame": "dataset",
     "read_fit_table": "dataset", "fit_to_table": "batch",
     "Gallery": "recognition", "Identifier": "recognition",
     "enrol_files": "recognition.workflow", "identify_files": "recognition.workflow",

@@ -780,18 +780,10 @@ def gallery_remove(person, db_path):
 @_db_option
 def gallery_export(output, db_path):
     """Write every enrolled scan as a CSV row: person, file, quality, pose, coefficients a1..aN."""
-    import pandas as pd
-
     from .outputs import TABLE, OutputPlan
 
     outputs = OutputPlan(output=(output, TABLE))
-    rows = _open_gallery(db_path).scans()
-    table = pd.DataFrame([{"person": r["person"], "scan": r["path"], "sha256": r["sha256"],
-                           "status": "ok", "quality": r["quality"], "method": r["method"],
-                           "rmse_mm": r["metrics"].get("rmse_mm"),
-                           **{f"rotation_{a}_deg": v for a, v in zip("xyz", r["pose"]["rotation_deg"])},
-                           **{f"a{i + 1}": c for i, c in enumerate(r["coefficients"])},
-                           **{f"e{i + 1}": c for i, c in enumerate(r["expression"])}} for r in rows])
+    table = _open_gallery(db_path).to_frame()
     with outputs:
         table.to_csv(outputs["output"], index=False)
     click.echo(f"wrote {len(table)} scan(s) to {output}")

@@ -74,6 +74,22 @@ def fit_row(result, *, person: str | None = None, error: str | None = None, scan
     return row
 
 
+def to_frame(results, people=None):
+    """A pandas DataFrame of FitResults (or of fit_many's (path, result, error) items), one
+    fit-table row each; `people`: the person of each, optional."""
+    import pandas as pd
+
+    rows = []
+    for i, item in enumerate(results):
+        person = people[i] if people is not None else None
+        if isinstance(item, tuple):
+            path, result, error = item
+            rows.append(fit_row(result, person=person, error=error, scan=str(path)))
+        else:
+            rows.append(fit_row(item, person=person))
+    return pd.DataFrame(rows)
+
+
 def coefficient_matrix(table, prefix: str = "a") -> np.ndarray:
     """The (n, k) block of columns a1..ak (or e1..ek) of a fit table."""
     columns = sorted((c for c in table.columns if c.startswith(prefix) and c[len(prefix):].isdigit()),

@@ -43,7 +43,7 @@ class DepthMap:
         v, u = np.nonzero(self.valid)
         return backproject(self.intrinsics, u, v, self.depth_mm[v, u])
 
-    def to_point_cloud(self):
+    def to_open3d(self):
         """The valid pixels as an Open3D PointCloud (camera frame, mm)."""
         import open3d as o3d
 

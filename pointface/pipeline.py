@@ -34,15 +34,30 @@ def load_landmarks(path) -> dict:
     return points
 
 
-def fit_file(path, model: MorphableModel, options: FitOptions = FitOptions(), *,
-             intrinsics: Intrinsics, preprocessing: Preprocessing = Preprocessing(),
-             intrinsics_source: str = "", progress=None) -> tuple[FitResult, DepthMap | None]:
-    """Load a depth file, prepare it as `preprocessing` says, find the face and fit `model`.
+def fit_file(path, model="default", options: FitOptions | None = None, *,
+             intrinsics: Intrinsics | str | None = None, preprocessing: Preprocessing = Preprocessing(),
+             intrinsics_source: str = "", progress=None, **option_values) -> tuple[FitResult, DepthMap | None]:
+    """Load a depth file (image, array or point cloud), prepare it as `preprocessing` says, find
+    the face and fit `model` (a MorphableModel, or anything `load_model` takes), with the CLI's
+    defaults: `fit_file("scan.png")`, `fit_file("scan.png", method="crs2", components=10)`.
 
+    options / option_values : a FitOptions, or its fields as keywords
+    intrinsics : an Intrinsics, a spec ("kinect-v2", "FX,FY,CX,CY", a JSON file), or None: the
+        scan's sidecar, an organised cloud's own camera, else Kinect v1 (as the CLI)
     Returns the FitResult (check `.ok`; timings: fit_s the localisation and fit, total_s with
     loading) and the face region it was fitted to (None when no face was found).
     """
     start = time.perf_counter()
+    if not isinstance(model, MorphableModel):
+        from .models import load_model
+
+        model = load_model(model)
+    options = replace(options or FitOptions(), **option_values)
+    if not isinstance(intrinsics, Intrinsics):
+        from .camera import resolve_intrinsics
+
+        intrinsics, source = resolve_intrinsics(intrinsics, Path(path))
+        intrinsics_source = intrinsics_source or source
     depth = load_depth(path, intrinsics, depth_scale=preprocessing.depth_scale)
     frame = preprocess(depth, preprocessing)
     result, face = fit_scan(frame, model, options, range_mm=band_range_mm(preprocessing),

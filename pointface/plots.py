@@ -25,7 +25,7 @@ def save_figure(fig, path) -> None:
 
 
 def fit_figure(scan_mm: np.ndarray, model_mm: np.ndarray, path=None, *, title: str = "",
-               limit_mm: float = 10.0):
+               limit_mm: float = 10.0, axes=None):
     """Scan | fitted model depth | residual (scan - model) heat map with a colour bar in mm.
 
     scan_mm, model_mm : (H, W) depth in mm, NaN (or 0 in the scan) where there is none.
@@ -33,8 +33,11 @@ def fit_figure(scan_mm: np.ndarray, model_mm: np.ndarray, path=None, *, title: s
     scan = np.where(scan_mm > 0, scan_mm, np.nan)
     both = np.concatenate([scan[np.isfinite(scan)], model_mm[np.isfinite(model_mm)]])
     lo, hi = (np.percentile(both, [1, 99]) if both.size else (0, 1))
-    fig = _figure(figsize=(12, 4.6))
-    axes = fig.subplots(1, 3)
+    if axes is None:
+        fig = _figure(figsize=(12, 4.6))
+        axes = fig.subplots(1, 3)
+    else:  # three axes of the caller's figure (a notebook's plt.subplots(1, 3))
+        fig = axes[0].figure
     for ax, image, name in ((axes[0], scan, "scan"), (axes[1], model_mm, "fitted model")):
         im = ax.imshow(image, cmap="viridis_r", vmin=lo, vmax=hi)
         ax.set_title(f"{name} depth")
@@ -52,14 +55,18 @@ def fit_figure(scan_mm: np.ndarray, model_mm: np.ndarray, path=None, *, title: s
     return fig
 
 
-def recognition_figure(scores, classifier: str = "whitened", path=None):
+def recognition_figure(scores, classifier: str = "whitened", path=None, *, axes=None):
     """Confusion matrix of one classifier's known probes, and the open-set DET curve of every
     classifier: known probes missed (not identified, or rejected) against strangers accepted,
     as the gate's distance threshold is swept. `scores` as `evaluation.open_set_protocol` returns."""
     import numpy as np
 
-    fig = _figure(figsize=(12, 5))
-    ax1, ax2 = fig.subplots(1, 2)
+    if axes is None:
+        fig = _figure(figsize=(12, 5))
+        ax1, ax2 = fig.subplots(1, 2)
+    else:  # two axes of the caller's figure
+        ax1, ax2 = axes
+        fig = ax1.figure
     part = scores[(scores.classifier == classifier) & scores.enrolled]
     labels = sorted(set(part.truth) | set(part.best))
     index = {label: i for i, label in enumerate(labels)}

@@ -79,8 +79,9 @@ def test_open3d_geometry_out_and_library_defaults_match_the_cli(synthetic_scan, 
 
     scan, _ = synthetic_scan
     frame = DepthMap(scan.astype(float), KINECT_V1)
-    assert len(frame.to_point_cloud().points) == int((scan > 0).sum())
+    assert len(frame.to_open3d().points) == int((scan > 0).sum())
     result = fit(frame, procedural_model, FitOptions())
     assert len(result.shape_coefficients) == 20  # the CLI's default for gauss-newton
     mesh = fitted_triangle_mesh(result, procedural_model)
+    assert len(result.to_open3d(procedural_model).triangles) == len(mesh.triangles)
     assert len(mesh.vertices) == procedural_model.n_vertices and mesh.has_vertex_normals()

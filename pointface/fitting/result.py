@@ -112,6 +112,12 @@ class FitResult:
             "camera": self.camera,
         })
 
+    def to_open3d(self, model):
+        """The fitted instance as an Open3D TriangleMesh (camera frame, mm, vertex normals)."""
+        from .fit import fitted_triangle_mesh
+
+        return fitted_triangle_mesh(self, model)
+
     def to_json(self, **kwargs) -> str:
         """Strict JSON (no NaN or infinity: a fit that made them is not ok, see quality.py)."""
         return json.dumps(self.to_dict(), indent=kwargs.pop("indent", 2), allow_nan=False, **kwargs)

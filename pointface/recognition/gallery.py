@@ -390,6 +390,19 @@ class Gallery:
                         "camera_source": r[10] if extra else ""})
         return out
 
+    def to_frame(self):
+        """Every enrolled scan as a pandas DataFrame: person, path, quality, method, fitted_at,
+        RMSE, rotation, coefficients a1..aN and expression e1..eM."""
+        import pandas as pd
+
+        return pd.DataFrame([{"person": r["person"], "path": r["path"], "sha256": r["sha256"],
+                              "quality": r["quality"], "method": r["method"], "fitted_at": r["fitted_at"],
+                              "rmse_mm": r["metrics"].get("rmse_mm"),
+                              **{f"rotation_{a}_deg": v for a, v in zip("xyz", r["pose"].get("rotation_deg", ()))},
+                              **{f"a{i + 1}": c for i, c in enumerate(r["coefficients"])},
+                              **{f"e{i + 1}": c for i, c in enumerate(r["expression"])}}
+                             for r in self.scans()])
+
     def samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Identity coefficients X (n, k), person names y (n,) and quality weights w (n,) of
         every enrolled scan."""
