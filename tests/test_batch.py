@@ -74,3 +74,39 @@ def test_dask_gives_the_same_rows_as_a_local_run(people, tmp_path):
                if not c.endswith("_s") and c in dask.select_dtypes("number").columns]
     assert len(numbers) > 30
     assert np.allclose(local[numbers], dask[numbers], rtol=0, atol=1e-9, equal_nan=True)
+
+
+def test_a_killed_batch_resumes_to_the_same_table(tmp_path):
+    """kill -9 in the middle of a table run, then --resume: only the missing scans are fitted
+    and the table equals an uninterrupted run's (timings aside)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "data" / "people"
+    command = [sys.executable, "-m", "pointface.cli", "fit", str(root), "--table"]
+    table = tmp_path / "killed.csv"
+    process = subprocess.Popen(command + [str(table), "-q"], stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+    journal = journal_path(table)
+    deadline = time.time() + 120
+    while time.time() < deadline and (not journal.exists() or journal.read_text().count("\n") < 3):
+        time.sleep(0.2)
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    finished = [json.loads(line) for line in journal.read_text().splitlines() if line.endswith("}")]
+    assert 3 <= len(finished) < 12 and not table.exists()
+    out = subprocess.run(command + [str(table), "--resume"], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    full = tmp_path / "full.csv"
+    assert subprocess.run(command + [str(full), "-q"]).returncode == 0
+    a, b = pd.read_csv(table), pd.read_csv(full)
+    kept = a.set_index("scan")
+    for row in (r for r in finished if r["status"] != "error"):  # not fitted again: timings survive
+        assert kept.loc[row["scan"], "fit_s"] == pytest.approx(row["fit_s"])
+    assert list(a.scan) == list(b.scan) and list(a.status) == list(b.status)
+    numbers = [c for c in b.select_dtypes("number").columns if not c.endswith("_s")]
+    assert np.allclose(a[numbers], b[numbers], rtol=0, atol=1e-6, equal_nan=True)
