@@ -156,3 +156,19 @@ def test_enrol_of_nothing_readable_creates_no_gallery(tmp_path):
                                    "--db", str(tmp_path / "g.sqlite")])
     assert out.exit_code == 2 and "not a regular file" in out.output and "file not found" in out.output
     assert not (tmp_path / "g.sqlite").exists()
+
+
+def test_empty_triangle_lists_are_named(tmp_path):
+    import h5py
+    import scipy.io
+
+    scipy.io.savemat(tmp_path / "m.mat", {"shapeMU": np.zeros((9, 1)), "shapePC": np.eye(9)[:, :2],
+                                          "shapeEV": np.ones((2, 1)), "tl": np.zeros((0, 3))})
+    _refused(["model", "info", str(tmp_path / "m.mat")], "no triangles")
+    with h5py.File(tmp_path / "m.h5", "w") as f:
+        f["shape/model/mean"] = np.zeros(9, np.float32)
+        f["shape/model/pcaBasis"] = np.eye(9, 2, dtype=np.float32)
+        f["shape/model/pcaVariance"] = np.ones(2, np.float32)
+        f["shape/representer/cells"] = np.zeros((3, 0), np.int32)
+        f["shape/representer/points"] = np.zeros((3, 3), np.float32)
+    _refused(["model", "info", str(tmp_path / "m.h5")], "no triangles")

@@ -36,6 +36,8 @@ def load(path: Path) -> MorphableModel:
         raise ModelError(f"{path}: inconsistent sizes shapeMU {mu.shape}, shapePC {pc.shape}, "
                          f"shapeEV {ev.shape}")
     n = mu.size // 3
+    if tl.size == 0:
+        raise ModelError(f"{path}: the mesh has no triangles (tl is empty)")
     if tl.ndim != 2 or 3 not in tl.shape:
         raise ModelError(f"{path}: tl has shape {tl.shape}, expected (T, 3)")
     if tl.shape[1] != 3:

@@ -33,6 +33,8 @@ def load(path: Path) -> MorphableModel:
             raise ModelError(f"{path}: statismo layout incomplete ({exc})") from None
         n = mean.size // 3
         triangles = cells.T if cells.shape[0] == 3 else cells
+        if triangles.size == 0:
+            raise ModelError(f"{path}: the mesh has no triangles (/shape/representer/cells is empty)")
         if triangles.max() >= n:
             raise ModelError(f"{path}: triangle indices beyond the {n} vertices")
         expression_basis = expression_sigma = None

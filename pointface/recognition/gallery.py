@@ -83,11 +83,23 @@ def _uri(path: Path, mode: str) -> str:
     return f"file:{quote(str(path.resolve()))}?mode={mode}"
 
 
+def _open_readonly(path: Path):
+    """A connection that cannot write. A WAL database in a folder we cannot write cannot even
+    be read normally (SQLite wants its -shm file): then the file is read as it is on disk."""
+    db = sqlite3.connect(_uri(path, "ro"), uri=True, timeout=BUSY_TIMEOUT_S, isolation_level=None)
+    try:
+        db.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()
+        return db
+    except sqlite3.OperationalError:
+        db.close()
+        return sqlite3.connect(_uri(path, "ro") + "&immutable=1", uri=True, isolation_level=None)
+
+
 def _inspect(path: Path) -> str:
     """What the existing file at `path` is, read without writing: "pointface", "legacy" (a
     pointface 0.1 gallery), "empty" (a database without tables) or the reason it is none."""
     try:
-        db = sqlite3.connect(_uri(path, "ro"), uri=True, timeout=BUSY_TIMEOUT_S)
+        db = _open_readonly(path)
         try:
             app, = db.execute("PRAGMA application_id").fetchone()
             tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
@@ -146,15 +158,7 @@ class Gallery:
     # ---- opening and creating ------------------------------------------------------------
     def _connect(self):
         if self.readonly:
-            try:
-                db = sqlite3.connect(_uri(self.path, "ro"), uri=True, timeout=BUSY_TIMEOUT_S,
-                                     isolation_level=None)
-                db.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()
-                return db
-            except sqlite3.OperationalError:
-                # a WAL gallery in a folder we cannot write: read the file as it is on disk
-                return sqlite3.connect(_uri(self.path, "ro") + "&immutable=1", uri=True,
-                                       isolation_level=None)
+            return _open_readonly(self.path)
         db = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_S, isolation_level=None)
         db.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
         db.execute("PRAGMA foreign_keys = ON")
@@ -169,6 +173,9 @@ class Gallery:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".new", dir=self.path.parent)
             os.close(fd)
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)  # as a plain new file would be, not mkstemp's 0600
         except OSError as exc:
             raise GalleryError(f"{self.path}: cannot create the gallery ({exc.strerror})") from None
         try:
