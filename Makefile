@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 DEMO := demo-output
 
-.PHONY: demo test bench clean system-deps
+.PHONY: demo test test-min bench clean system-deps
 
 $(VENV)/.installed: pyproject.toml
 	@sh scripts/ensure-system-deps.sh
@@ -28,8 +28,17 @@ demo: $(VENV)/.installed
 	$(VENV)/bin/pointface fit $(DEMO)/scan.png --json $(DEMO)/fit.json --mesh $(DEMO)/fit.ply --plot $(DEMO)/fit.png
 	@echo "demo: fitted a real Kinect v2 frame (real.json, real.png) and a synthetic scan (scan.png, fit.json, fit.ply, fit.png) in $(DEMO)/"
 
+# The same tests against the oldest versions pyproject.toml allows (scripts/min-versions.txt).
+MIN_VENV ?= .venv-min
+test-min:
+	@sh scripts/ensure-system-deps.sh
+	$(PYTHON) -m venv $(MIN_VENV)
+	$(MIN_VENV)/bin/python -m pip install --quiet --upgrade pip
+	$(MIN_VENV)/bin/python -m pip install --quiet -c scripts/min-versions.txt -e '.[test]'
+	$(MIN_VENV)/bin/python -m pytest -q
+
 bench: $(VENV)/.installed
 	$(PY) benchmarks/fit_methods.py
 
 clean:
-	rm -rf $(VENV) $(DEMO) .pytest_cache
+	rm -rf $(VENV) $(MIN_VENV) $(DEMO) .pytest_cache

@@ -43,7 +43,9 @@ print(len(mesh.vertices), "mesh vertices,", len(cloud.points), "scan points")
 # pandas DataFrame (status, quality, pose, coefficients a1..a20, timings).
 
 # %%
-table = fit_dataset(person_frames(ROOT / "data" / "people"), workers=2)
+# (`workers=2` fits in two processes; in a script, put the calls under
+# `if __name__ == "__main__":`, as multiprocessing requires: workers start as fresh processes)
+table = fit_dataset(person_frames(ROOT / "data" / "people"))
 print(table[["scan", "person", "status", "quality", "rmse_mm"]].to_string(index=False))
 print(to_frame([result])[["scan", "status", "a1", "a2"]])
 

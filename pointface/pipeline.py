@@ -78,7 +78,10 @@ def fit_many(paths, model_path, options: FitOptions, *, intrinsics_spec, preproc
 
     Each job carries the file's path and the settings only (a few hundred bytes); every worker
     process loads the model once (`_cached_model`) however many scans it fits. On a cluster the
-    scan files must be readable by the workers under the same paths (a shared file system)."""
+    scan files must be readable by the workers under the same paths (a shared file system).
+    Local workers are started fresh (forkserver or spawn, not fork: forking a process with
+    OpenMP threads running can deadlock), so a script calling this with workers > 1 needs the
+    usual `if __name__ == "__main__":` guard."""
     jobs = [(str(p), model_path, options, intrinsics_spec, preprocessing) for p in paths]
     results = [None] * len(jobs)
     if scheduler and jobs:
@@ -95,7 +98,12 @@ def fit_many(paths, model_path, options: FitOptions, *, intrinsics_spec, preproc
     if workers > 1 and len(jobs) > 1:
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        import multiprocessing
+
+        # Not fork: a child forked from a process whose OpenMP/Open3D threads are running can
+        # deadlock (seen with open3d 0.18); forkserver children start from a clean process.
+        method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context(method)) as pool:
             futures = {pool.submit(_fit_job, job): i for i, job in enumerate(jobs)}
             for future in as_completed(futures):
                 results[futures[future]] = future.result()
