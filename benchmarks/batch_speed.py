@@ -63,7 +63,7 @@ def main():
             "of worker cores until the scheduler's per-task overhead (milliseconds) or the shared "
             "file system's reads (80-600 kB per frame) dominate; on this 2-core machine two "
             "workers are the ceiling, and the one-process run already uses the second core part "
-            "of the time (Open3D's and BLAS's threads), hence 1.4x rather than 2x. Rows are written by the submitting process through the "
+            "of the time (Open3D's and BLAS's threads), hence 1.2-1.4x rather than 2x (runs vary by about 15 %). Rows are written by the submitting process through the "
             "journal as results arrive, so a lost worker costs only its running task and "
             "`--resume` refits only what has no row.\n")
     write_section("batch", text)
