@@ -69,8 +69,12 @@ def main():
             "components, no expression). The difference is the RMS distance over the inner face between "
             "the fitted shape and the .npz copy's fitted shape, vertex by vertex (median and max over "
             "the scans). Layouts that cannot carry landmarks (BFM 2009 at another vertex count than "
-            "53,490, FLAME) get the nose tip from geometry, which moves the crop a little and the "
-            "fit with it; statismo carries them as named 3-D points.\n\n"
+            "53,490, FLAME) get them carried over by ICP from the packaged face; here the faces "
+            "are that face's own, so the carry-over is exact (on another face model it lands "
+            "within 3-10 mm: tests/test_models.py, the procedural model). statismo carries them "
+            "as named 3-D points. The 0.1 mm on one scan of the BFM-unit layouts: the mean stored "
+            "in micrometres as float32 differs by about a nanometre, which flips one discrete "
+            "choice (a correspondence or visibility test) in that fit.\n\n"
             + markdown_table(pd.DataFrame(rows)) + "\n")
     write_section("layouts", text)
     print(text)

@@ -147,9 +147,20 @@ def test_a_landmark_table_of_another_mesh_is_dropped(tmp_path):
     face = load_model("default")
     wrong = MorphableModel(**{**face.__dict__, "landmarks": {"nose_tip": 8319, "eye_outer_left": 5}})
     model = conform(wrong, "test")
-    assert set(model.landmarks) == {"nose_tip"}
-    assert np.linalg.norm(model.mean[model.nose_tip] - face.mean[face.nose_tip]) < 5
+    assert model.landmarks == face.landmarks  # carried over from the reference face: the same face
     assert any("dropped" in n for n in model.notes)
+
+
+def test_landmarks_carried_over_to_another_face_model():
+    """The procedural model's faces are not ICT's: landmarks carried over by ICP land within
+    10 mm of the procedural model's own."""
+    from pointface.models.conform import geometric_nose_tip, transfer_landmarks
+
+    other = load_model("procedural")
+    found = transfer_landmarks(other.mean, geometric_nose_tip(other.mean))
+    assert set(found) == set(other.landmarks)
+    for name, index in found.items():
+        assert np.linalg.norm(other.mean[index] - other.mean[other.landmarks[name]]) < 10, name
 
 
 def test_forcing_a_layout(tmp_path):

@@ -9,8 +9,10 @@ loader that trusts its documentation fails silently on them.
 - Basis: orthonormal columns; a scaled or non-orthogonal basis is re-expressed as an orthonormal
   basis times standard deviations (the same space of faces).
 - Landmarks: the nose tip must be the face's most prominent point (within NOSE_TOLERANCE_MM of
-  it); landmarks from a table that fails that check are dropped and the nose tip found
-  geometrically, and a `landmarks` override (name -> vertex index) wins over all.
+  it); landmarks from a table that fails that check are dropped, and a mesh without landmarks
+  gets them geometrically: the packaged ICT-FaceKit face, whose landmarks are labelled, aligned
+  to its mean face by ICP (else the nose tip alone, as the most prominent point). A `landmarks`
+  override (name -> vertex index) wins over all.
 Every correction is one line in `model.notes`, which `pointface model info` prints.
 """
 from __future__ import annotations
@@ -68,19 +70,63 @@ def conform(model, source: str, landmarks: dict | None = None):
         notes.append(f"landmarks: {len(marks)} from the override file")
     else:
         geometric = geometric_nose_tip(mean)
+        why = None
         if "nose_tip" in marks:
             off = float(np.linalg.norm(mean[marks["nose_tip"]] - mean[geometric]))
             if off > NOSE_TOLERANCE_MM:
-                notes.append(f"landmarks: the file's or table's nose tip (vertex {marks['nose_tip']}) "
-                             f"is {off:.0f} mm from the face's most prominent point; its landmarks "
-                             f"were dropped and the nose tip found geometrically (vertex {geometric})")
-                marks = {"nose_tip": geometric}
+                why = (f"the file's or table's nose tip (vertex {marks['nose_tip']}) is {off:.0f} mm "
+                       "from the face's most prominent point; its landmarks were dropped")
         else:
-            marks["nose_tip"] = geometric
-            notes.append(f"landmarks: no nose tip in the file; found geometrically (vertex {geometric})")
+            why = "no nose tip in the file"
+        if why:
+            transferred = transfer_landmarks(mean, geometric)
+            if transferred:
+                marks = transferred
+                notes.append(f"landmarks: {why}; all {len(marks)} found geometrically, carried over "
+                             "from the packaged ICT-FaceKit face aligned to this mean face by ICP "
+                             f"(nose tip vertex {marks['nose_tip']})")
+            else:
+                marks = {"nose_tip": geometric}
+                notes.append(f"landmarks: {why}; the nose tip found geometrically (vertex {geometric}), "
+                             "no other landmark (the reference face did not align)")
     return replace(model, mean=mean, basis=basis, sigma=sigma, expression_sigma=e_sigma,
                    triangles=np.ascontiguousarray(triangles, dtype=np.int32), landmarks=marks,
                    notes=tuple(notes))
+
+
+TRANSFER_MIN_FITNESS = 0.6    # share of the reference face within TRANSFER_MAX_MM after ICP
+TRANSFER_MAX_MM = 5.0
+
+
+def transfer_landmarks(mean: np.ndarray, nose_tip: int) -> dict:
+    """Landmarks of a mesh that has none: the packaged ICT-FaceKit face (a real face with
+    labelled landmarks) is put nose tip on nose tip, aligned to this mean face by Open3D ICP with
+    scale (inner face only), and each of its landmarks goes to the nearest vertex here. {} when
+    the alignment is poor (not a face like it)."""
+    import open3d as o3d
+
+    from . import load_model
+
+    reference = load_model("default")
+    inner = np.flatnonzero(reference.regions["inner_face"])
+    source = reference.mean[inner] - reference.mean[reference.nose_tip] + mean[nose_tip]
+    near = np.linalg.norm(mean - mean[nose_tip], axis=1) < 110.0
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(mean[near]))
+    result = o3d.pipelines.registration.registration_icp(
+        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source)), target, 10.0, np.eye(4),
+        o3d.pipelines.registration.TransformationEstimationPointToPoint(with_scaling=True),
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=60))
+    check = o3d.pipelines.registration.evaluate_registration(
+        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source)), target, TRANSFER_MAX_MM,
+        result.transformation)
+    if check.fitness < TRANSFER_MIN_FITNESS:
+        return {}
+    from scipy.spatial import cKDTree
+
+    moved = (np.c_[reference.mean - reference.mean[reference.nose_tip] + mean[nose_tip],
+                   np.ones(reference.n_vertices)] @ result.transformation.T)[:, :3]
+    tree = cKDTree(mean)
+    return {name: int(tree.query(moved[index])[1]) for name, index in reference.landmarks.items()}
 
 
 def geometric_nose_tip(mean: np.ndarray) -> int:
