@@ -9,6 +9,10 @@ import numpy as np
 from ..errors import ModelError
 from .base import MorphableModel, orthonormalise
 
+# BFM 2017 bfm_nomouth's nose tip (FORMATS.md); conform.py checks it against the geometry.
+BFM2017_NOMOUTH_VERTICES = 53149
+BFM2017_NOSE_TIP = 8156
+
 # Names in BFM 2017's landmark metadata that we map onto our own landmark names.
 LANDMARK_NAMES = {"center.nose.tip": "nose_tip", "right.eye.corner_outer": "eye_outer_right",
                   "left.eye.corner_outer": "eye_outer_left", "right.eye.corner_inner": "eye_inner_right",
@@ -47,6 +51,8 @@ def load(path: Path) -> MorphableModel:
             mean = mean + e_mean
         mean = mean.reshape(n, 3)
         landmarks = _landmarks(f, mean)
+        if not landmarks and n == BFM2017_NOMOUTH_VERTICES:  # the known table, for its mesh only
+            landmarks = {"nose_tip": BFM2017_NOSE_TIP}
     names = tuple(f"expression{i:02d}" for i in range(0 if expression_basis is None
                                                        else expression_basis.shape[1]))
     return MorphableModel(name=f"statismo {path.name}", mean=mean, basis=basis, sigma=sigma,
