@@ -118,7 +118,7 @@ def _face_in_bfm2009_layout(path, *, unit_per_mm=1000.0, reverse=False, scaled_b
     """The packaged default face (a real face, 11,248 vertices) written in the BFM 2009 layout:
     a vertex count for which BFM's landmark table (nose tip 8319, ...) is wrong."""
     face = load_model("default")
-    n, k = face.n_vertices, 8
+    k = 8
     tl = face.triangles[:, [0, 2, 1]] if not reverse else face.triangles  # BFM winds the other way
     pc = face.basis[:, :k] * (face.sigma[:k] if scaled_basis else 1.0)
     scipy.io.savemat(path, {"shapeMU": (face.mean.reshape(-1, 1) * unit_per_mm).astype(np.float32),

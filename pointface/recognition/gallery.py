@@ -422,11 +422,6 @@ class Gallery:
         return (np.array([r["coefficients"] for r in rows], float), np.array([r["person"] for r in rows]),
                 np.array([r["quality"] for r in rows], float))
 
-    def components(self) -> int:
-        """How many identity coefficients each enrolled fit has."""
-        settings = self.settings()
-        return int(settings.get("components") or self.samples()[0].shape[1])
-
     # ---- the trained identifier, cached as plain data -------------------------------------------
     def identifier(self, classifier: str, target_frr: float):
         """The open-set Identifier for the current content, trained and calibrated when the cache
