@@ -57,9 +57,11 @@ def read_rows(table: Path) -> list[dict]:
     if journal.exists():
         for line in journal.read_text(errors="replace").splitlines():
             try:
-                rows.append(json.loads(line))
+                row = json.loads(line)
             except ValueError:
-                pass  # the line a killed run was writing
+                continue  # the line a killed run was writing
+            if isinstance(row, dict) and isinstance(row.get("scan"), str):
+                rows.append(row)
     return rows
 
 
@@ -67,11 +69,17 @@ def read_table(path: Path):
     import pandas as pd
 
     try:
-        return pd.read_parquet(path) if path.suffix.lower() == ".parquet" else pd.read_csv(path)
+        if path.suffix.lower() == ".parquet":
+            frame = pd.read_parquet(path)
+        else:  # text columns stay text ("007" is a person, not 7)
+            frame = pd.read_csv(path, dtype={"scan": str, "person": str, "status": str, "reasons": str})
     except ImportError:
         raise InputError(f"{path}: reading Parquet needs pyarrow (pip install 'pointface[parquet]')") from None
     except (OSError, ValueError) as exc:
         raise InputError(f"{path}: not a readable fit table ({exc.__class__.__name__})") from None
+    if "scan" not in frame.columns or "status" not in frame.columns:
+        raise InputError(f"{path}: not a pointface fit table (no scan and status columns)")
+    return frame
 
 
 def write_table(frame, path: Path) -> None:
@@ -98,8 +106,11 @@ def check_table_path(path: Path) -> None:
 
         if importlib.util.find_spec("pyarrow") is None:
             raise InputError(f"{path}: writing Parquet needs pyarrow (pip install 'pointface[parquet]')") from None
-    if not path.resolve().parent.is_dir():
+    folder = path.resolve().parent
+    if not folder.is_dir():
         raise InputError(f"{path}: the folder to write into does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise InputError(f"{path}: the folder to write into is not writable")
 
 
 def fit_to_table(paths, table, model_path="default", options=None, *, intrinsics_spec=None,
@@ -125,7 +136,19 @@ def fit_to_table(paths, table, model_path="default", options=None, *, intrinsics
         journal_path(table).unlink()  # a fresh run: the old journal is not ours to continue
     finished = {str(r["scan"]): r for r in previous if r.get("status") != "error"}
     todo = [p for p in paths if str(p) not in finished]
-    journal = open(journal_path(table), "a", encoding="utf-8")
+    try:
+        torn = False
+        if journal_path(table).exists():  # a killed run may have left half a line: end it first
+            with open(journal_path(table), "rb") as f:
+                f.seek(0, os.SEEK_END)
+                if f.tell():
+                    f.seek(-1, os.SEEK_END)
+                    torn = f.read(1) != b"\n"
+        journal = open(journal_path(table), "a", encoding="utf-8")
+        if torn:
+            journal.write("\n")
+    except OSError as exc:
+        raise InputError(f"{journal_path(table)}: cannot write the journal ({exc.strerror})") from None
 
     def record(item):
         path, result, error = item

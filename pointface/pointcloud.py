@@ -73,7 +73,10 @@ def estimate_intrinsics(points_mm: np.ndarray, size: tuple[int, int]) -> Intrins
     x, y, z = points_mm[good].T
     fx, cx = np.linalg.lstsq(np.stack([x / z, np.ones_like(z)], axis=1), u[good], rcond=None)[0]
     fy, cy = np.linalg.lstsq(np.stack([y / z, np.ones_like(z)], axis=1), v[good], rcond=None)[0]
-    return Intrinsics(float(fx), float(fy), float(cx), float(cy), width, height)
+    from .camera import _checked
+
+    return _checked(Intrinsics(float(fx), float(fy), float(cx), float(cy), width, height),
+                    "the organised cloud's estimated camera (a mirrored cloud?)")
 
 
 def depth_from_points(points, *, size: tuple[int, int] | None = None,

@@ -110,3 +110,26 @@ def test_a_killed_batch_resumes_to_the_same_table(tmp_path):
     assert list(a.scan) == list(b.scan) and list(a.status) == list(b.status)
     numbers = [c for c in b.select_dtypes("number").columns if not c.endswith("_s")]
     assert np.allclose(a[numbers], b[numbers], rtol=0, atol=1e-6, equal_nan=True)
+
+
+def test_resume_after_a_torn_line_keeps_every_finished_row(people, tmp_path):
+    """A torn last line must not swallow the next run's first row, and text columns stay text."""
+    table = tmp_path / "fits.csv"
+    first = str(people / "alice" / "1.png")
+    journal_path(table).write_text(json.dumps({"scan": first, "person": "007", "status": "ok",
+                                               "quality": 0.5}) + "\n" + '{"scan": "half')
+    from pointface.batch import fit_to_table, read_rows
+
+    seen = []
+
+    def journal_holds_the_new_row(row):  # what a second kill right now would leave behind
+        seen.append(row["scan"] in {r["scan"] for r in read_rows(table)})
+
+    fit_to_table([first, str(people / "alice" / "2.png")], table, resume=True,
+                 on_done=journal_holds_the_new_row)
+    assert seen == [True]
+    runner = CliRunner()
+    frame = pd.read_csv(table, dtype={"person": str})
+    assert len(frame) == 2 and frame.set_index("scan").loc[first, "person"] == "007"
+    again = runner.invoke(cli, ["fit", str(people / "alice"), "--table", str(table), "--resume"])
+    assert again.exit_code == 0 and len(pd.read_csv(table)) == 2

@@ -168,3 +168,12 @@ def test_every_layout_written_by_export_loads_back_as_the_same_faces(tmp_path, f
     coeffs = model.basis.T @ (target - model.mean).ravel() / model.sigma
     assert np.abs(model.instance(coeffs) - target).max() < 0.05
     assert np.linalg.norm(model.mean[model.nose_tip] - face.mean[face.nose_tip]) < 5.0
+
+
+def test_a_flame_pickle_of_object_arrays_is_refused(tmp_path, face):
+    """numpy object arrays (pointers in disguise) are never built: only number arrays."""
+    data = {"v_template": np.array([[1, "x", None]], dtype=object), "shapedirs": np.zeros((1, 3, 1)),
+            "f": np.zeros((1, 3), np.uint32)}
+    (tmp_path / "objects.pkl").write_bytes(pickle.dumps(data, protocol=2))
+    with pytest.raises(ModelError, match="numbers only"):
+        load_model(tmp_path / "objects.pkl")

@@ -349,3 +349,26 @@ def test_evaluate_a_folder_of_real_people(tmp_path):
     assert table.startswith("scan,person,status") and table.count("\n") == 13
     again = runner.invoke(cli, args + ["--plot", str(tmp_path / "det.png")])  # reads the table
     assert again.exit_code == 0 and (tmp_path / "det.png").stat().st_size > 1000
+
+
+def test_crafted_gallery_contents_are_one_line_errors_or_retrained(tmp_path):
+    path = tmp_path / "g.sqlite"
+    g = Gallery(path)
+    centres = _enrol_people(g, ["alice", "bob"])
+    g.identifier("whitened", 0.05)
+    g.db.execute("UPDATE identifiers SET arrays = ?", (b"PK\x03\x04garbage",))  # a damaged cache
+    assert g.identifier("whitened", 0.05).identify(centres["bob"])[0].person == "bob"
+    g.db.execute("UPDATE people SET name = ? WHERE name = 'alice'", (b"\xffblob",))  # not text
+    assert any("blob" in printable_name for printable_name, _ in g.people())
+    g.db.execute("UPDATE scans SET pose = '{\"rotation_deg\": 5}' WHERE id = 1")
+    with pytest.raises(GalleryError, match="rotation of three numbers"):
+        g.to_frame()
+    g.close()
+    hollow = tmp_path / "hollow.sqlite"  # pointface's mark, but none of its tables
+    db = sqlite3.connect(hollow)
+    db.execute("PRAGMA application_id = 1349797475")
+    db.execute("CREATE TABLE other (x)")
+    db.commit()
+    db.close()
+    with pytest.raises(GalleryError, match="corrupt gallery"):
+        Gallery(hollow, create=False, readonly=True).people()

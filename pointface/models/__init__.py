@@ -60,19 +60,18 @@ def load_model(path=None, *, landmarks=None, layout: str | None = None) -> Morph
         raise ModelError(f"{path}: model file not found")
     if not path.is_dir() and not path.is_file():
         raise ModelError(f"{path}: not a regular file (a pipe or a device), expected a model")
+    from .conform import conform
     from .registry import find_layout
 
     try:
-        model = find_layout(path, layout).load(path)
-    except (ValueError, TypeError, IndexError, KeyError, OSError) as exc:
+        model = conform(validated(find_layout(path, layout).load(path), str(path)), str(path))
+    except (ValueError, TypeError, IndexError, KeyError, OSError, MemoryError) as exc:
         # a layout's loader met something its documentation does not allow (a word where a
         # vertex index should be, text that is not UTF-8, a string for the mean, ...)
         what = str(exc).splitlines()[0][:160] if str(exc) else ""
         raise ModelError(f"{path}: malformed model file ({exc.__class__.__name__}"
                          + (f": {what}" if what else "") + ")") from None
-    from .conform import conform
-
-    return with_default_regions(conform(validated(model, str(path)), str(path)))
+    return with_default_regions(model)
 
 
 def load_npz(path: Path) -> MorphableModel:

@@ -127,7 +127,7 @@ def validated(model: MorphableModel, source: str) -> MorphableModel:
     n = model.mean.shape[0] if model.mean.ndim == 2 else 0
     if model.mean.ndim != 2 or model.mean.shape[1] != 3 or n < 3:
         fail(f"the mean must be (vertices, 3), not {model.mean.shape}")
-    if model.basis.ndim != 2 or model.basis.shape[0] != 3 * n:
+    if model.basis.ndim != 2 or model.basis.shape[0] != 3 * n or model.basis.shape[1] == 0:
         fail(f"the shape basis is {model.basis.shape}, expected ({3 * n}, components) for {n} vertices")
     if model.sigma.shape != (model.basis.shape[1],):
         fail(f"{model.sigma.size} standard deviations for {model.basis.shape[1]} components")

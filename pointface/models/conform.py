@@ -61,7 +61,8 @@ def conform(model, source: str, landmarks: dict | None = None):
         notes.append("winding: the triangles at the nose tip faced into the head; flipped")
     marks = dict(model.landmarks)
     if landmarks is not None:
-        bad = {k: v for k, v in landmarks.items() if not (isinstance(v, int) and 0 <= v < len(mean))}
+        bad = {k: v for k, v in landmarks.items()
+               if isinstance(v, bool) or not (isinstance(v, int) and 0 <= v < len(mean))}
         if bad:
             name, value = next(iter(bad.items()))
             raise ModelError(f"{source}: landmark override {name!r} = {value!r} is not a vertex "

@@ -147,7 +147,7 @@ def load_deep3d(path: Path) -> MorphableModel:
 # ---- FLAME: a pickle, read by an unpickler that may only build arrays -------------------------
 
 class _Inert:
-    """What a chumpy object becomes: its pickled state, nothing that runs."""
+    """What a chumpy object (or a sparse matrix) becomes: its pickled state, nothing that runs."""
 
     def __init__(self, *args, **kwargs):
         self.state = {}
@@ -158,32 +158,99 @@ class _Inert:
     def array(self):
         for key in ("x", "a", "r"):
             value = self.state.get(key)
+            if isinstance(value, _ArraySpec):
+                return value.array
             if isinstance(value, np.ndarray):
                 return value
-        raise ModelError("a chumpy object without an array in it")
+        raise ModelError("an object of the pickle (chumpy or sparse) holds no plain array where one is needed")
 
 
-_ALLOWED = {("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
-            ("numpy", "ndarray"), ("numpy", "dtype"), ("numpy.core.multiarray", "scalar"),
-            ("numpy._core.multiarray", "scalar"), ("copy_reg", "_reconstructor"),
-            ("copyreg", "_reconstructor"), ("__builtin__", "object"), ("builtins", "object"),
-            ("builtins", "set"), ("__builtin__", "set"),
-            ("_codecs", "encode")}  # bytes in a protocol-2 pickle written by Python 3
-_SPARSE = {"csc_matrix", "csr_matrix", "coo_matrix"}
+class _DtypeSpec:
+    """numpy.dtype as a pickle rebuilds it, reduced to what a number array needs: the type code
+    and the byte order. Nothing of the pickled state reaches numpy (a forged dtype state can make
+    numpy read raw bytes as object pointers)."""
+
+    def __init__(self, code=None, *_):
+        self.code, self.order = code, None
+
+    def __setstate__(self, state):
+        if isinstance(state, tuple) and len(state) > 1 and state[1] in ("<", ">", "|", "="):
+            self.order = state[1]
+
+    def dtype(self) -> np.dtype:
+        code = self.code.decode("latin1") if isinstance(self.code, bytes) else self.code
+        if not isinstance(code, str):
+            raise pickle.UnpicklingError("a dtype that is not a type code")
+        dtype = np.dtype(code)
+        if dtype.kind not in "biufc" or dtype.fields is not None:
+            raise pickle.UnpicklingError(f"refused to build an array of {dtype} (numbers only)")
+        return dtype.newbyteorder(self.order) if self.order in ("<", ">") else dtype
+
+
+class _ArraySpec:
+    """numpy.ndarray as a pickle rebuilds it (_reconstruct, then the state (version, shape,
+    dtype, fortran order, raw bytes)): the array is built here from the bytes, after checking
+    that the shape and the type account for exactly those bytes."""
+
+    def __init__(self, *_):
+        self.array = None
+
+    def __setstate__(self, state):
+        if not isinstance(state, tuple) or len(state) not in (4, 5):
+            raise pickle.UnpicklingError("not an array's state")
+        shape, dtype, fortran, raw = state[-4:]
+        if not isinstance(dtype, _DtypeSpec) or not isinstance(shape, tuple) or \
+                not all(isinstance(d, int) and d >= 0 for d in shape):
+            raise pickle.UnpicklingError("not a number array's state")
+        dt = dtype.dtype()  # first: an object array's state is a list of objects, not bytes
+        if isinstance(raw, str):
+            raw = raw.encode("latin1")  # a Python 2 pickle read with encoding="latin1"
+        if not isinstance(raw, (bytes, bytearray)):
+            raise pickle.UnpicklingError("an array without its bytes")
+        if int(np.prod(shape, dtype=np.float64)) * dt.itemsize != len(raw):
+            raise pickle.UnpicklingError(f"an array of shape {shape} and type {dt} that does not "
+                                         f"match its {len(raw)} bytes")
+        self.array = np.frombuffer(bytes(raw), dtype=dt).reshape(shape, order="F" if fortran else "C")
+
+
+def _reconstruct(*_):
+    return _ArraySpec()
+
+
+def _scalar(dtype, raw=b""):
+    if not isinstance(dtype, _DtypeSpec):
+        raise pickle.UnpicklingError("a scalar of an unknown type")
+    raw = raw.encode("latin1") if isinstance(raw, str) else raw
+    dt = dtype.dtype()
+    if not isinstance(raw, (bytes, bytearray)) or len(raw) != dt.itemsize:
+        raise pickle.UnpicklingError("a scalar without its bytes")
+    return np.frombuffer(bytes(raw), dtype=dt)[0]
+
+
+# What a FLAME pickle may build. Arrays and their types are rebuilt by the stand-ins above, never
+# by numpy's own unpickling; chumpy objects and sparse matrices become inert states; copyreg and
+# object are what protocol 2 uses to make those; bytes come through _codecs.encode.
+_ALLOWED = {
+    ("numpy.core.multiarray", "_reconstruct"): _reconstruct,
+    ("numpy._core.multiarray", "_reconstruct"): _reconstruct,
+    ("numpy", "ndarray"): _ArraySpec, ("numpy", "dtype"): _DtypeSpec,
+    ("numpy.core.multiarray", "scalar"): _scalar, ("numpy._core.multiarray", "scalar"): _scalar,
+}
+_PLAIN = {("copy_reg", "_reconstructor"), ("copyreg", "_reconstructor"), ("__builtin__", "object"),
+          ("builtins", "object"), ("builtins", "set"), ("__builtin__", "set"),
+          ("builtins", "bytes"), ("__builtin__", "bytes"), ("_codecs", "encode")}
 
 
 class _ArraysOnly(pickle.Unpickler):
     def find_class(self, module, name):
         if (module, name) in _ALLOWED:
+            return _ALLOWED[(module, name)]
+        if (module, name) in _PLAIN:
             import importlib
 
             module = {"__builtin__": "builtins", "copy_reg": "copyreg"}.get(module, module)
             return getattr(importlib.import_module(module), name)
-        if module.startswith("scipy.sparse") and name in _SPARSE:
-            import scipy.sparse
-
-            return getattr(scipy.sparse, name)
-        if module.split(".")[0] == "chumpy":
+        if module.split(".")[0] in ("chumpy", "scipy"):  # chumpy objects; scipy.sparse matrices
             return _Inert
         raise pickle.UnpicklingError(f"refused to build {module}.{name}")
 
@@ -191,8 +258,12 @@ class _ArraysOnly(pickle.Unpickler):
 def _as_array(value) -> np.ndarray:
     if isinstance(value, _Inert):
         return np.asarray(value.array())
-    if hasattr(value, "toarray"):
-        return value.toarray()
+    if isinstance(value, _ArraySpec):
+        if value.array is None:
+            raise ModelError("an array without its state")
+        return value.array
+    if isinstance(value, (list, tuple)):
+        return np.asarray([_as_array(v) for v in value])
     return np.asarray(value)
 
 
@@ -200,12 +271,19 @@ def load_flame(path: Path, shape_components: int = 300) -> MorphableModel:
     try:
         with open(path, "rb") as f:
             data = _ArraysOnly(f, encoding="latin1").load()
-    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError, TypeError) as exc:
+    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError, TypeError,
+            ValueError, MemoryError, RecursionError) as exc:
         raise ModelError(f"{path}: not a FLAME model pickle pointface reads ({exc})") from None
     if not isinstance(data, dict) or not {"v_template", "shapedirs", "f"} <= set(data):
         raise ModelError(f"{path}: not a FLAME model (needs v_template, shapedirs, f)")
-    template = _as_array(data["v_template"]).astype(np.float64)
-    dirs = _as_array(data["shapedirs"]).astype(np.float64)
+    try:
+        template = _as_array(data["v_template"]).astype(np.float64)
+        dirs = _as_array(data["shapedirs"]).astype(np.float64)
+        faces = _as_array(data["f"])
+    except ModelError as exc:
+        raise ModelError(f"{path}: {exc}") from None
+    if dirs.ndim != 3:
+        raise ModelError(f"{path}: shapedirs of shape {dirs.shape}, expected (vertices, 3, directions)")
     if template.ndim != 2 or template.shape[1] != 3 or dirs.shape[:2] != template.shape:
         raise ModelError(f"{path}: v_template {template.shape} and shapedirs {dirs.shape} do not match")
     n = len(template)
@@ -217,6 +295,6 @@ def load_flame(path: Path, shape_components: int = 300) -> MorphableModel:
         e_basis, e_sigma = _basis(flat[:, k:], None)
         expression = {"expression_basis": e_basis, "expression_sigma": e_sigma,
                       "expression_names": tuple(f"exp{i + 1}" for i in range(e_basis.shape[1]))}
-    tri = _triangles(_as_array(data["f"]), n, path, one_based=False)
+    tri = _triangles(faces, n, path, one_based=False)
     return MorphableModel(name=f"FLAME ({Path(path).name})", mean=template, basis=basis, sigma=sigma,
                           triangles=tri, source=str(path), **expression)

@@ -74,6 +74,7 @@ def file_sha256(path) -> str:
 def printable(name: str) -> str:
     """A stored name as it may be printed on one line: control characters (a newline would forge
     a row of `gallery list`) escaped, everything else as given."""
+    name = name if isinstance(name, str) else str(name)
     return "".join(c if c.isprintable() else repr(c)[1:-1] for c in name)
 
 
@@ -90,8 +91,10 @@ def _open_readonly(path: Path):
     try:
         db.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()
         return db
-    except sqlite3.OperationalError:
+    except sqlite3.OperationalError as exc:
         db.close()
+        if "locked" in str(exc) or "busy" in str(exc):
+            raise  # another process is writing: wait for it, never read past its journal
         return sqlite3.connect(_uri(path, "ro") + "&immutable=1", uri=True, isolation_level=None)
 
 
@@ -260,8 +263,15 @@ class Gallery:
 
     # ---- meta -----------------------------------------------------------------------------
     def meta(self, key):
-        row = self.db.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
+        row = self._read("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
         return None if row is None else row[0]
+
+    def _read(self, query, parameters=()):
+        """A query of a reading method; a damaged file is a GalleryError, not a traceback."""
+        try:
+            return self.db.execute(query, parameters)
+        except sqlite3.DatabaseError as exc:
+            raise GalleryError(f"{self.path}: corrupt gallery ({exc})") from None
 
     def _set_meta(self, key, value):
         self.db.execute("INSERT INTO meta(key, value) VALUES(?, ?) ON CONFLICT(key) DO UPDATE "
@@ -326,6 +336,9 @@ class Gallery:
         added, duplicates = 0, []
         try:
             with self._transaction():
+                # again, now that no other writer can come between: two first enrolments with
+                # different settings must not both be stored
+                self.check_settings(settings)
                 if not self.settings():
                     self._set_meta("settings", json.dumps({k: settings.get(k) for k in SETTING_KEYS}))
                 self.db.execute("INSERT OR IGNORE INTO people(name, created) VALUES(?, ?)", (person, now))
@@ -358,39 +371,49 @@ class Gallery:
         self.db.execute("DELETE FROM identifiers")
 
     def has_scan(self, person: str, sha: str) -> bool:
-        return self.db.execute("SELECT 1 FROM scans JOIN people ON people.id = person_id "
-                               "WHERE name = ? AND sha256 = ?", (person, sha)).fetchone() is not None
+        return self._read("SELECT 1 FROM scans JOIN people ON people.id = person_id "
+                          "WHERE name = ? AND sha256 = ?", (person, sha)).fetchone() is not None
 
     def remove(self, person: str) -> int:
-        with self._transaction():
-            row = self.db.execute("SELECT id FROM people WHERE name = ?", (person,)).fetchone()
-            if row is None:
-                raise GalleryError(f"{self.path}: no person {printable(person)!r} in the gallery")
-            n = self.db.execute("DELETE FROM scans WHERE person_id = ?", (row[0],)).rowcount
-            self.db.execute("DELETE FROM people WHERE id = ?", (row[0],))
-            self._changed()
+        try:
+            with self._transaction():
+                row = self.db.execute("SELECT id FROM people WHERE name = ?", (person,)).fetchone()
+                if row is None:
+                    raise GalleryError(f"{self.path}: no person {printable(person)!r} in the gallery")
+                n = self.db.execute("DELETE FROM scans WHERE person_id = ?", (row[0],)).rowcount
+                self.db.execute("DELETE FROM people WHERE id = ?", (row[0],))
+                self._changed()
+        except sqlite3.DatabaseError as exc:
+            raise GalleryError(f"{self.path}: could not write the gallery ({exc})") from None
         return n
 
     # ---- reading --------------------------------------------------------------------------
     def people(self) -> list[tuple[str, int]]:
-        return self.db.execute("SELECT name, COUNT(scans.id) FROM people LEFT JOIN scans ON "
-                               "scans.person_id = people.id GROUP BY people.id ORDER BY name").fetchall()
+        return [(str(name), n) for name, n in self._read(
+            "SELECT name, COUNT(scans.id) FROM people LEFT JOIN scans ON "
+            "scans.person_id = people.id GROUP BY people.id ORDER BY name").fetchall()]
 
     def scans(self, person: str | None = None) -> list[dict]:
         extra = ", expression, quality, camera_source" if not self._legacy else ""
         query = ("SELECT name, path, sha256, coefficients, pose, metrics, method, fitted_at"
                  f"{extra} FROM scans JOIN people ON people.id = person_id")
-        rows = self.db.execute(query + (" WHERE name = ?" if person else "") + " ORDER BY name, scans.id",
-                               (person,) if person else ()).fetchall()
+        rows = self._read(query + (" WHERE name = ?" if person else "") + " ORDER BY name, scans.id",
+                          (person,) if person else ()).fetchall()
         if person and not rows:
             raise GalleryError(f"{self.path}: no person {printable(person)!r} in the gallery")
         out = []
         for r in rows:
             where = f"{self.path}: corrupt gallery (scan {printable(r[1])!r} of {printable(r[0])!r}:"
-            out.append({"person": r[0], "path": r[1], "sha256": r[2],
+            pose = _json_dict(r[4], f"{where} pose)")
+            rotation = pose.get("rotation_deg", [0.0, 0.0, 0.0])
+            if not (isinstance(rotation, list) and len(rotation) == 3
+                    and all(isinstance(a, (int, float)) for a in rotation)):
+                raise GalleryError(f"{where} pose) has no rotation of three numbers")
+            metrics = _json_dict(r[5], f"{where} metrics)")
+            metrics = {k: v for k, v in metrics.items() if isinstance(v, (int, float, type(None)))}
+            out.append({"person": str(r[0]), "path": str(r[1]), "sha256": str(r[2]),
                         "coefficients": _numbers(r[3], f"{where} coefficients)"),
-                        "pose": _json_dict(r[4], f"{where} pose)"),
-                        "metrics": _json_dict(r[5], f"{where} metrics)"), "method": r[6],
+                        "pose": pose, "metrics": metrics, "method": str(r[6]),
                         "fitted_at": r[7],
                         "expression": _numbers(r[8], f"{where} expression)") if extra else [],
                         "quality": _quality(r[9], f"{where} quality)") if extra else 1.0,
@@ -441,7 +464,7 @@ class Gallery:
                     with np.load(io.BytesIO(row[2]), allow_pickle=False) as npz:
                         arrays = {name: npz[name] for name in npz.files}
                     return Identifier.from_state(json.loads(row[1]), arrays)
-                except (ValueError, OSError, KeyError, TypeError):
+                except Exception:  # noqa: BLE001 - whatever is wrong with it, retraining is safe
                     pass  # a damaged cache is retrained, never a dead end
         X, y, w = self.samples()
         identifier = Identifier(classifier, target_frr).fit(X, y, sample_weight=w)
