@@ -59,7 +59,7 @@ class OutputPlan:
                 for name, tmp in self.temporary.items():
                     if tmp.exists():
                         os.replace(tmp, self.targets[name])
-            except OSError as error:
+            except OSError as error:  # rare (the folder was checked): earlier renames stand
                 self._discard()
                 raise InputError(f"{self.targets[name]}: could not be written ({error.strerror})") from None
             return False

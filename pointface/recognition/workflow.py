@@ -120,7 +120,11 @@ def enrol_files(gallery: Gallery, person: str, paths, acquisition: Acquisition =
         if not os.path.isfile(path):  # os.path: False on any OSError (a name too long, ...)
             report.skipped.append((str(path), "not a regular file" if os.path.exists(path) else "file not found"))
             continue
-        sha = file_sha256(path)
+        try:
+            sha = file_sha256(path)
+        except OSError as exc:
+            report.skipped.append((str(path), f"cannot read it ({exc.strerror})"))
+            continue
         if gallery.has_scan(person, sha) or sha in shas.values():
             report.duplicates.append(str(path))
             continue
