@@ -519,7 +519,11 @@ def model_info(path, as_json):
         click.echo(json.dumps(info, indent=2))
         return
     for key, value in info.items():
-        click.echo(f"{key:22s} {value}")
+        if key == "corrections":  # one line each: what was found and corrected on loading
+            for i, line in enumerate(value):
+                click.echo(f"{key if i == 0 else '':22s} {line}")
+        else:
+            click.echo(f"{key:22s} {value}")
 
 
 # ---- recognition --------------------------------------------------------------------------------
