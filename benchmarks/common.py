@@ -49,3 +49,16 @@ def markdown_table(frame) -> str:
     rule = "|" + "---|" * len(frame.columns)
     rows = ["| " + " | ".join(map(str, row)) + " |" for row in frame.itertuples(index=False)]
     return "\n".join([head, rule, *rows])
+
+
+def default_model_scans(count: int, seed: int, hair_mm: float = 0.0):
+    """(the default model, [(depth, truth)] of `count` plain synthetic Kinect v1 scans of it),
+    every second one with `hair_mm` of hair."""
+    import numpy as np
+
+    from pointface.models import load_model
+    from pointface.synth import synthesize
+
+    model = load_model("default")
+    rng = np.random.default_rng(seed)
+    return model, [synthesize(model, rng=rng, hair_mm=hair_mm if i % 2 else 0.0) for i in range(count)]

@@ -13,24 +13,20 @@ import argparse
 import numpy as np
 import pandas as pd
 
-from common import machine, markdown_table, write_section
+from common import default_model_scans, machine, markdown_table, write_section
 
 import pointface.fitting.gauss_newton as gn
 from pointface.camera import KINECT_V1
 from pointface.depth import DepthMap, check_depth_map
 from pointface.evaluation import shape_rmse
 from pointface.fitting import FitOptions, fit
-from pointface.models import load_model
-from pointface.synth import synthesize
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scans", type=int, default=20)
     args = parser.parse_args()
-    model = load_model("default")
-    rng = np.random.default_rng(5)
-    scans = [synthesize(model, rng=rng, hair_mm=10.0 if i % 2 else 0.0) for i in range(args.scans)]
+    model, scans = default_model_scans(args.scans, seed=5, hair_mm=10.0)
     full = gn.GaussNewtonSchedule().levels
     variants = [("prior 3 + level above the mouth (the default)", 3.0, full),
                 ("prior 3, no level above the mouth", 3.0, full[:2]),

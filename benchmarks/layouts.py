@@ -15,14 +15,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from common import machine, markdown_table, write_section
+from common import default_model_scans, machine, markdown_table, write_section
 
 from pointface.camera import KINECT_V1
 from pointface.depth import DepthMap, check_depth_map
 from pointface.fitting import FitOptions, fit
 from pointface.models import load_model
 from pointface.models.export import LAYOUTS, write_layout
-from pointface.synth import synthesize
 
 SUFFIX = {"bfm2009": ".mat", "face3d": ".mat", "deep3d": ".mat", "statismo": ".h5", "flame": ".pkl",
           "npz": ".npz"}
@@ -32,9 +31,8 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scans", type=int, default=6)
     args = parser.parse_args()
-    source = load_model("default")
-    rng = np.random.default_rng(3)
-    scans = [synthesize(source, rng=rng)[0] for _ in range(args.scans)]
+    source, scans = default_model_scans(args.scans, seed=3)
+    scans = [depth for depth, _ in scans]
     options = FitOptions(components=20, expression=False)  # not every layout has expression
     fitted, rows = {}, []
     inner = np.flatnonzero(source.regions["inner_face"])  # the face, not the extrapolated head

@@ -27,49 +27,30 @@ def _mat_with(*names):
     return detect
 
 
-def _ict(path):
-    from . import ict
-    return ict.load(path)
+def _lazy(module: str | None, function: str):
+    """A loader that imports its layout's module (None: this package) only when a file of that
+    layout is loaded."""
+    def load(path):
+        import importlib
 
-
-def _bfm2009(path):
-    from . import bfm2009
-    return bfm2009.load(path)
-
-
-def _face3d(path):
-    from . import derivatives
-    return derivatives.load_face3d(path)
-
-
-def _deep3d(path):
-    from . import derivatives
-    return derivatives.load_deep3d(path)
-
-
-def _flame(path):
-    from . import derivatives
-    return derivatives.load_flame(path)
-
-
-def _statismo(path):
-    from . import statismo
-    return statismo.load(path)
-
-
-def _npz(path):
-    from . import load_npz
-    return load_npz(path)
+        where = importlib.import_module(f".{module}", __package__) if module else \
+            importlib.import_module(__package__)
+        return getattr(where, function)(path)
+    return load
 
 
 LAYOUTS = (
-    Layout("ict", "ICT-FaceKit FaceXModel/ folder", lambda p: p.is_dir(), _ict),
-    Layout("face3d", "face3d / 3DDFA BFM.mat (a model struct)", _mat_with("model"), _face3d),
-    Layout("deep3d", "Deep3DFaceRecon BFM_model_front.mat", _mat_with("meanshape", "idBase"), _deep3d),
-    Layout("bfm2009", "BFM 2009 01_MorphableModel.mat (v5 or v7.3)", _suffix(".mat"), _bfm2009),
-    Layout("statismo", "BFM 2017 / 2019 statismo HDF5", _suffix(".h5", ".hdf5"), _statismo),
-    Layout("flame", "FLAME 2020 / 2023 pickle", _suffix(".pkl"), _flame),
-    Layout("npz", "pointface .npz (plain arrays)", _suffix(".npz"), _npz),
+    Layout("ict", "ICT-FaceKit FaceXModel/ folder", lambda p: p.is_dir(), _lazy("ict", "load")),
+    Layout("face3d", "face3d / 3DDFA BFM.mat (a model struct)", _mat_with("model"),
+           _lazy("derivatives", "load_face3d")),
+    Layout("deep3d", "Deep3DFaceRecon BFM_model_front.mat", _mat_with("meanshape", "idBase"),
+           _lazy("derivatives", "load_deep3d")),
+    Layout("bfm2009", "BFM 2009 01_MorphableModel.mat (v5 or v7.3)", _suffix(".mat"),
+           _lazy("bfm2009", "load")),
+    Layout("statismo", "BFM 2017 / 2019 statismo HDF5", _suffix(".h5", ".hdf5"),
+           _lazy("statismo", "load")),
+    Layout("flame", "FLAME 2020 / 2023 pickle", _suffix(".pkl"), _lazy("derivatives", "load_flame")),
+    Layout("npz", "pointface .npz (plain arrays)", _suffix(".npz"), _lazy(None, "load_npz")),
 )
 
 
