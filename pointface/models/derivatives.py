@@ -9,8 +9,8 @@
 - FLAME 2020 / 2023 (`generic_model.pkl`, `flame2023.pkl`): a pickle of a dict with v_template
   (5023, 3) metres, shapedirs (5023, 3, 400: 300 shape then 100 expression directions), f (9976, 3)
   0-based, and more. The file holds chumpy objects; it is read by a restricted unpickler that
-  builds only numpy arrays, scipy sparse matrices and inert stand-ins for chumpy's classes (their
-  stored array), and refuses every other class: a pickle is a program, and this one is only
+  builds only number arrays (rebuilt here from their checked bytes) and inert stand-ins for
+  chumpy's classes and sparse matrices (their stored state), and refuses every other class: a pickle is a program, and this one is only
   allowed to describe arrays. Identity comes from the shape directions; the expression
   directions are kept apart as for BFM 2017.
 
