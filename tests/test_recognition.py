@@ -372,3 +372,15 @@ def test_crafted_gallery_contents_are_one_line_errors_or_retrained(tmp_path):
     db.close()
     with pytest.raises(GalleryError, match="corrupt gallery"):
         Gallery(hollow, create=False, readonly=True).people()
+
+
+def test_calibration_holds_with_few_scans_in_many_coefficients():
+    """5 scans per person in 20 coefficients: an in-sample covariance would make the enrolled
+    scans look closer than new ones (17 % of genuine probes rejected at a nominal 5 %)."""
+    rng = np.random.default_rng(1)
+    centres = rng.normal(0, 3, (6, 20))
+    X = np.concatenate([c + rng.normal(0, 1, (5, 20)) for c in centres])
+    y = np.repeat([f"p{i}" for i in range(6)], 5)
+    probes = np.concatenate([c + rng.normal(0, 1, (50, 20)) for c in centres])
+    identifier = Identifier("whitened", 0.05).fit(X, y)
+    assert np.mean([m.person is None for m in identifier.identify(probes)]) <= 0.10

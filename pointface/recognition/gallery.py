@@ -327,7 +327,6 @@ class Gallery:
 
         if not person or not person.strip():
             raise GalleryError("a person needs a non-empty name")
-        self.check_settings(settings)
         for path, _, result in fits:
             problem = _unfit_reason(result, settings)
             if problem:
@@ -336,8 +335,8 @@ class Gallery:
         added, duplicates = 0, []
         try:
             with self._transaction():
-                # again, now that no other writer can come between: two first enrolments with
-                # different settings must not both be stored
+                # inside the transaction, where no other writer can come between: two first
+                # enrolments with different settings must not both be stored
                 self.check_settings(settings)
                 if not self.settings():
                     self._set_meta("settings", json.dumps({k: settings.get(k) for k in SETTING_KEYS}))
