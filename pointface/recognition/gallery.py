@@ -327,10 +327,6 @@ class Gallery:
 
         if not person or not person.strip():
             raise GalleryError("a person needs a non-empty name")
-        for path, _, result in fits:
-            problem = _unfit_reason(result, settings)
-            if problem:
-                raise GalleryError(f"{path}: not enrolled: {problem}")
         now = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
         added, duplicates = 0, []
         try:
@@ -338,6 +334,10 @@ class Gallery:
                 # inside the transaction, where no other writer can come between: two first
                 # enrolments with different settings must not both be stored
                 self.check_settings(settings)
+                for path, _, result in fits:
+                    problem = _unfit_reason(result, settings)
+                    if problem:
+                        raise GalleryError(f"{path}: not enrolled: {problem}")
                 if not self.settings():
                     self._set_meta("settings", json.dumps({k: settings.get(k) for k in SETTING_KEYS}))
                 self.db.execute("INSERT OR IGNORE INTO people(name, created) VALUES(?, ?)", (person, now))
