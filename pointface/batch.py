@@ -14,6 +14,7 @@ import json
 import os
 from pathlib import Path
 
+from .dataset import read_fit_table, write_fit_table
 from .errors import InputError
 
 TABLE_SUFFIXES = (".csv", ".parquet")
@@ -51,7 +52,7 @@ def read_rows(table: Path) -> list[dict]:
     """The rows of an existing table and of its journal (a torn last journal line is dropped)."""
     rows = []
     if table.exists():
-        frame = read_table(table)
+        frame = read_fit_table(table)
         rows.extend(frame.to_dict("records"))
     journal = journal_path(table)
     if journal.exists():
@@ -63,39 +64,6 @@ def read_rows(table: Path) -> list[dict]:
             if isinstance(row, dict) and isinstance(row.get("scan"), str):
                 rows.append(row)
     return rows
-
-
-def read_table(path: Path):
-    import pandas as pd
-
-    try:
-        if path.suffix.lower() == ".parquet":
-            frame = pd.read_parquet(path)
-        else:  # text columns stay text ("007" is a person, not 7)
-            frame = pd.read_csv(path, dtype={"scan": str, "person": str, "status": str, "reasons": str})
-    except ImportError:
-        raise InputError(f"{path}: reading Parquet needs pyarrow (pip install 'pointface[parquet]')") from None
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{path}: not a readable fit table ({exc.__class__.__name__})") from None
-    if "scan" not in frame.columns or "status" not in frame.columns:
-        raise InputError(f"{path}: not a pointface fit table (no scan and status columns)")
-    return frame
-
-
-def write_table(frame, path: Path) -> None:
-    """CSV or Parquet by the name, atomically (a temporary name with the same extension)."""
-    tmp = path.with_name(f".{path.stem}.part{path.suffix}")
-    try:
-        if path.suffix.lower() == ".parquet":
-            frame.to_parquet(tmp, index=False)
-        else:
-            frame.to_csv(tmp, index=False)
-        os.replace(tmp, path)
-    except ImportError:
-        raise InputError(f"{path}: writing Parquet needs pyarrow (pip install 'pointface[parquet]')") from None
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def check_table_path(path: Path) -> None:
@@ -170,7 +138,7 @@ def fit_to_table(paths, table, model_path="default", options=None, *, intrinsics
     order = {str(p): i for i, p in enumerate(paths)}
     rows = sorted(finished.values(), key=lambda r: order.get(str(r["scan"]), len(order)))
     frame = pd.DataFrame(rows)
-    write_table(frame, table)
+    write_fit_table(frame, table)
     journal_path(table).unlink(missing_ok=True)
     return frame
 

@@ -7,7 +7,6 @@ nothing, and recognition can be re-run on it without fitting again.
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -98,16 +97,21 @@ def coefficient_matrix(table, prefix: str = "a") -> np.ndarray:
 
 
 def read_fit_table(path):
-    """A fit table written by `write_fit_table` (CSV)."""
+    """A fit table (CSV or Parquet by the name) as written by `write_fit_table`."""
     import pandas as pd
 
     path = Path(path)
     try:
-        table = pd.read_csv(path)
+        if path.suffix.lower() == ".parquet":
+            table = pd.read_parquet(path)
+        else:  # text columns stay text ("007" is a person, not 7)
+            table = pd.read_csv(path, dtype={"scan": str, "person": str, "status": str, "reasons": str})
     except FileNotFoundError:
         raise InputError(f"{path}: fit table not found") from None
+    except ImportError:
+        raise InputError(f"{path}: reading Parquet needs pyarrow (pip install 'pointface[parquet]')") from None
     except (OSError, ValueError, pd.errors.ParserError) as exc:
-        raise InputError(f"{path}: not a readable fit table ({exc})") from None
+        raise InputError(f"{path}: not a readable fit table ({exc.__class__.__name__})") from None
     missing = {"scan", "person", "status", "quality"} - set(table.columns)
     if missing:
         raise InputError(f"{path}: not a pointface fit table (no column {', '.join(sorted(missing))})")
@@ -115,20 +119,23 @@ def read_fit_table(path):
 
 
 def write_fit_table(table, path) -> None:
-    """Write a fit table as CSV, atomically (a temporary file in the same folder, renamed)."""
+    """Write a fit table as CSV or Parquet by the name, atomically (a temporary name in the same
+    folder with the same extension, renamed)."""
+    import os
+
     path = Path(path)
     tmp = path.with_name(f".{path.stem}.part{path.suffix}")
-    table.to_csv(tmp, index=False)
-    tmp.replace(path)
-
-
-def table_settings(table) -> dict:
-    """What the fits of a table have in common, as JSON-ready values."""
-    ok = table[table.status == "ok"]
-    return json.loads(json.dumps({
-        "methods": sorted(ok.method.dropna().unique().tolist()) if "method" in ok else [],
-        "models": sorted(ok.model_fingerprint.dropna().unique().tolist()) if "model_fingerprint" in ok else [],
-        "components": int(coefficient_matrix(ok).shape[1]) if len(ok) else 0}))
+    try:
+        if path.suffix.lower() == ".parquet":
+            table.to_parquet(tmp, index=False)
+        else:
+            table.to_csv(tmp, index=False)
+        os.replace(tmp, path)
+    except ImportError:
+        raise InputError(f"{path}: writing Parquet needs pyarrow (pip install 'pointface[parquet]')") from None
+    finally:
+        if tmp.exists():
+            tmp.unlink()
 
 
 def fit_dataset(pairs, model_path="default", options=None, *, intrinsics_spec=None,
