@@ -1,6 +1,6 @@
 """Datasets of many scans: the `person/frame.png` folder layout, and fits as one table row each.
 
-A fit table (pandas DataFrame; CSV on disk) holds per scan: the file, the person, the status and
+A fit table (pandas DataFrame; CSV or Parquet on disk) holds per scan: the file, the person, the status and
 reasons, the quality weight, the identity coefficients a1..aN, the expression coefficients
 e1..eM, the pose, the main checks and timings. It is plain data: reading one back executes
 nothing, and recognition can be re-run on it without fitting again.
