@@ -48,7 +48,10 @@ NOSE_NEARNESS = 0.5          # prominence traded per mm behind that nearest poin
 MIN_PROMINENCE_MM = 1.5
 TARGET_RADIUS_MM = 140.0    # scan kept around a candidate for its alignment
 # (distance mm, iterations, occluder margin mm) of the quick alignment's ICP stages
-ICP_STAGES = ((25.0, 15, 1e9), (10.0, 10, 8.0))
+# (max correspondence distance mm, iterations, occluder margin mm or None): the coarse stage runs
+# for every hypothesis, the fine one only for the REFINED best after it (most are far off).
+ICP_STAGES = ((25.0, 10, None), (10.0, 10, 8.0))
+REFINED = 10
 OCCLUDED_FREE_SHARE = 0.3   # a hand or a beard may hide this much of a face before it counts against it
 MAX_OCCLUDED_SHARE = 0.6    # more hidden than this is no verified face
 # Ranking (measured on ../shared/data/kinect2-faces with the ICT mean face, 108 frames): the share
@@ -317,11 +320,13 @@ class _Verifier:
         height = np.sum((points - x[nearest]) * n[nearest], axis=1)
         return (height > margin_mm) & (dist < 40.0)
 
-    def hypothesis(self, u: int, v: int, yaw_deg: float, prominence_mm: float) -> Hypothesis | None:
-        """Align the mean face with its nose tip at pixel (u, v), turned by yaw_deg, and score it:
-        the share of visible vertices within TIGHT_INLIER_MM of the scan, less the shares in
-        free space and off the scan (a real face's visible vertices all land on depth), plus
-        PROMINENCE_WEIGHT for a candidate that stands out like a nose."""
+    def hypothesis(self, u: int, v: int, yaw_deg: float, prominence_mm: float,
+                   stages: tuple = ICP_STAGES, start: Pose | None = None) -> Hypothesis | None:
+        """Align the mean face with its nose tip at pixel (u, v), turned by yaw_deg (or from
+        `start`, a hypothesis's pose to refine by later stages), and score it: the share of
+        visible vertices within TIGHT_INLIER_MM of the scan, less the shares in free space and
+        off the scan (a real face's visible vertices all land on depth), plus PROMINENCE_WEIGHT
+        for a candidate that stands out like a nose."""
         import open3d as o3d
 
         tip, target = self._target(u, v)
@@ -329,15 +334,21 @@ class _Verifier:
             return None
         points, normals = target
         source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.vertices))
-        rotation = rotation_matrix(0.0, yaw_deg, 0.0)
         transform = np.eye(4)
-        transform[:3, :3] = rotation
-        transform[:3, 3] = tip - rotation @ self.tip
+        if start is None:
+            rotation = rotation_matrix(0.0, yaw_deg, 0.0)
+            transform[:3, :3] = rotation
+            transform[:3, 3] = tip - rotation @ self.tip
+        else:
+            transform[:3, :3] = start.rotation
+            transform[:3, 3] = start.translation_mm
         registration = o3d.pipelines.registration
-        for distance, iterations, occluder_mm in ICP_STAGES:
+        for distance, iterations, occluder_mm in stages:
             # A hand, a beard or a fringe in front of the face pulls a symmetric ICP off it:
-            # scan points that far in front of the posed face are left out of each stage.
-            keep = ~self._in_front(points, transform, occluder_mm)
+            # scan points that far in front of the posed face are left out of the fine stage.
+            keep = np.ones(len(points), bool)
+            if occluder_mm is not None:
+                keep = ~self._in_front(points, transform, occluder_mm)
             if keep.sum() < MIN_VALID_PIXELS:
                 break
             cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[keep]))
@@ -405,13 +416,19 @@ def localise(depth: DepthMap, model, options: LocaliseOptions = LocaliseOptions(
         return Localisation((), (), ("no surface of a head's size stands out like a nose",),
                             0, n_segments)
     verifier = _Verifier(cleaned, model, options)
-    hypotheses = []
+    coarse = []
     for prominence, u, v in candidates:
         for yaw in options.yaw_starts_deg:
-            h = verifier.hypothesis(u, v, yaw, prominence)
+            h = verifier.hypothesis(u, v, yaw, prominence, stages=ICP_STAGES[:1])
             if h is not None:
-                hypotheses.append(h)
-    hypotheses.sort(key=lambda h: h.score, reverse=True)
+                coarse.append((h, prominence, u, v))
+    coarse.sort(key=lambda c: c[0].score, reverse=True)
+    # Only the best coarse alignments are refined (the rest keep their coarse pose and score,
+    # ranked after them): the fine stage on every one cost a third of the localisation.
+    refined = sorted((verifier.hypothesis(u, v, h.start_yaw_deg, prominence, stages=ICP_STAGES[1:],
+                                          start=h.pose) or h
+                      for h, prominence, u, v in coarse[:REFINED]), key=lambda h: h.score, reverse=True)
+    hypotheses = refined + [c[0] for c in coarse[REFINED:]]
     faces, tips = [], []
     for h in hypotheses:
         if len(faces) >= max_faces:

@@ -90,7 +90,11 @@ def test_statismo_fixtures(name):
 def test_ict_subset(ict_model):
     m = ict_model
     assert m.n_components == 20 and _orthonormal(m)
-    assert m.nose_tip == 4857
+    # The pronasale (the most anterior skin vertex), not iBUG 30 (4857), 3 mm above it.
+    assert m.nose_tip == 4841
+    skin = np.unique(m.triangles)
+    near = skin[np.linalg.norm(m.mean[skin] - m.mean[4857], axis=1) < 10]
+    assert m.mean[m.nose_tip, 2] == m.mean[near, 2].max()
     assert set(m.expression_names) == {"jawOpen", "eyeBlink_L", "eyeBlink_R"}
     # cm -> mm: a head is ~150 mm wide, not 15
     assert 120 < np.ptp(m.mean[:9409, 0]) < 300

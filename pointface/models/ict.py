@@ -20,6 +20,16 @@ FACE_END, INNER_FACE_END, HEAD_END = 9409, 6706, 11248
 IBUG = {"nose_tip": 30, "eye_outer_right": 36, "eye_inner_right": 39, "eye_inner_left": 42,
         "eye_outer_left": 45, "mouth_right": 48, "mouth_left": 54}
 EXPRESSIONS = ("jawOpen", "eyeBlink_L", "eyeBlink_R")
+PRONASALE_SEARCH_MM = 10.0
+
+
+def pronasale(mean_mm: np.ndarray, skin: np.ndarray, near: int) -> int:
+    """The nose tip as a depth camera sees it: the most anterior skin vertex (face toward +z)
+    within PRONASALE_SEARCH_MM of iBUG point 30. iBUG 30 is a 2-D annotation convention and sits
+    3 mm above the tip on the ICT mean; labelled Kinect v2 nose tips (kinect2-faces) lie at the
+    most anterior point, and so does the localiser's nose candidate."""
+    close = skin[np.linalg.norm(mean_mm[skin] - mean_mm[near], axis=1) <= PRONASALE_SEARCH_MM]
+    return int(close[np.argmax(mean_mm[close, 2])])
 
 
 def _obj_text(path: Path) -> str:
@@ -94,12 +104,15 @@ def load(folder: Path) -> MorphableModel:
         except (ValueError, KeyError, IndexError):
             raise ModelError(f"{index_file}: no usable idx_to_landmark_verts") from None
     n = len(neutral)
+    triangles = read_obj_triangles(neutral_path, HEAD_END)
+    if "nose_tip" in landmarks:
+        landmarks["nose_tip"] = pronasale(neutral * MM_PER_CM, np.unique(triangles), landmarks["nose_tip"])
     # The skin (face, head, neck): the crop by depth behind the nose tip then drops ears, neck and
     # the back of the head. (The face area alone leaves out pieces in front of the eyes.)
     face = np.arange(n) < HEAD_END
     return MorphableModel(
         name=f"ICT-FaceKit ({len(identities)} identities)", mean=neutral * MM_PER_CM,
-        basis=basis, sigma=sigma * MM_PER_CM, triangles=read_obj_triangles(neutral_path, HEAD_END),
+        basis=basis, sigma=sigma * MM_PER_CM, triangles=triangles,
         landmarks=landmarks,
         regions={"face": face, "ict_face_area": np.arange(n) < FACE_END,
                  "ict_inner_face": np.arange(n) < INNER_FACE_END},
