@@ -5,14 +5,18 @@ so that `pointface --help` answers at once.
 """
 from __future__ import annotations
 
-import json
-import sys
-from pathlib import Path
+from .threads import single_threaded_defaults
 
-import click
+single_threaded_defaults()  # before numpy or Open3D load: see threads.py
 
-from . import __version__
-from .errors import EXIT_BAD_INPUT, EXIT_FIT_FAILED, FitFailed, PointfaceError
+import json  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import click  # noqa: E402
+
+from . import __version__  # noqa: E402
+from .errors import EXIT_BAD_INPUT, EXIT_FIT_FAILED, FitFailed, PointfaceError  # noqa: E402
 
 CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 

@@ -102,8 +102,13 @@ def fit_many(paths, model_path, options: FitOptions, *, intrinsics_spec, preproc
 
         # Not fork: a child forked from a process whose OpenMP/Open3D threads are running can
         # deadlock (seen with open3d 0.18); forkserver children start from a clean process.
+        from .threads import single_threaded_children
+
         method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context(method)) as pool:
+        # One thread per worker, like Dask's: two workers with two OpenMP threads each on two
+        # cores fought over them (1.15-1.39x instead of up to 2x).
+        with single_threaded_children(), ProcessPoolExecutor(
+                max_workers=workers, mp_context=multiprocessing.get_context(method)) as pool:
             futures = {pool.submit(_fit_job, job): i for i, job in enumerate(jobs)}
             for future in as_completed(futures):
                 results[futures[future]] = future.result()

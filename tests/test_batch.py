@@ -1,5 +1,6 @@
 """Many scans into one table: folders and patterns, a row per scan, resume after a kill, Dask."""
 import json
+import sys
 
 import numpy as np
 import pandas as pd
@@ -133,3 +134,21 @@ def test_resume_after_a_torn_line_keeps_every_finished_row(people, tmp_path):
     assert len(frame) == 2 and frame.set_index("scan").loc[first, "person"] == "007"
     again = runner.invoke(cli, ["fit", str(people / "alice"), "--table", str(table), "--resume"])
     assert again.exit_code == 0 and len(pd.read_csv(table)) == 2
+
+
+def test_worker_processes_get_one_thread_unless_the_user_chose(monkeypatch):
+    """Processes started inside single_threaded_children get OMP_NUM_THREADS=1 (two workers with
+    two OpenMP threads each fought over two cores); the user's own value wins; the parent's
+    environment comes back as it was."""
+    import os
+    import subprocess
+
+    from pointface.threads import single_threaded_children
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "3")
+    probe = [sys.executable, "-c", "import os; print(os.environ.get('OMP_NUM_THREADS'), os.environ.get('OPENBLAS_NUM_THREADS'))"]
+    with single_threaded_children():
+        seen = subprocess.run(probe, capture_output=True, text=True, check=True).stdout.split()
+    assert seen == ["1", "3"]
+    assert "OMP_NUM_THREADS" not in os.environ and os.environ["OPENBLAS_NUM_THREADS"] == "3"
