@@ -70,12 +70,15 @@ def timed_runs(paths, runs):
             seconds = time.perf_counter() - start
             numbers = [c for c in table.select_dtypes("number").columns if not c.endswith("_s")]
             if reference is None:
-                reference, same = table, True
-            else:
-                same = bool(np.allclose(reference[numbers], table[numbers], rtol=0, atol=1e-6, equal_nan=True))
+                reference = table
+            # Rows equal to rounding: Open3D's raycasting threads make even a repeat in one
+            # process differ by ~1e-6 mm in a residual now and then.
+            diff = np.abs(reference[numbers].to_numpy(float) - table[numbers].to_numpy(float))
+            same = bool((np.nan_to_num(diff) <= 1e-4).all() and (reference.status == table.status).all())
             rows.append({"run": label, "frames": len(paths), "seconds": round(seconds, 1),
                          "frames per second": round(len(paths) / seconds, 2),
-                         "rows equal to one process": "yes" if same else "NO", "workers": workers})
+                         "rows equal to one process (1e-4)": "yes" if same else "NO",
+                         "largest difference": f"{np.nanmax(diff, initial=0.0):.1e}", "workers": workers})
             print(rows[-1], flush=True)
     frame = pd.DataFrame(rows)
     frame["speed-up"] = (frame.seconds[0] / frame.seconds).round(2)
@@ -114,7 +117,10 @@ def main():
              "file system's reads (80-600 kB per frame) dominate. Every process runs one OpenMP "
              "and BLAS thread: with the libraries' default threads a single process used 1.8 cores "
              "and was slower than with one, and two workers fought over the two cores (session 4: "
-             "1.15-1.39x). Rows are written by the submitting process through the journal as "
+             "1.15-1.39x). Dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536, which made "
+             "every fit 18 % slower (glibc then maps and unmaps each array over 128 kB); "
+             "`--scheduler local:N` starts them without it, and a cluster's workers should be "
+             "started without it too (README). Rows are written by the submitting process through the journal as "
              "results arrive, so a lost worker costs only its running task and `--resume` refits "
              "only what has no row.\n")
     write_section("batch", text)

@@ -137,8 +137,17 @@ def dask_client(scheduler: str):
             n = 0
         if n < 1:
             raise InputError(f"--scheduler {scheduler}: expected local:N with N >= 1")
-        with LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                          dashboard_address=None) as cluster, Client(cluster) as client:
+        import dask
+
+        # Dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536 (to return memory to
+        # the system), which pins glibc's mmap threshold: every array over 128 kB is then mapped
+        # and unmapped afresh, and a fit took 18 % longer (27 real frames: 7.5 -> 8.8 s).
+        environ = {name: value for name, value in
+                   dask.config.get("distributed.nanny.pre-spawn-environ", {}).items()
+                   if name != "MALLOC_TRIM_THRESHOLD_"}
+        with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}), \
+                LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                             dashboard_address=None) as cluster, Client(cluster) as client:
             yield client
         return
     try:
