@@ -14,21 +14,25 @@ head, empty rooms; every one must be refused.
 """
 from __future__ import annotations
 
-import argparse
-import time
+from pointface.threads import single_threaded_defaults
 
-import numpy as np
-import pandas as pd
+single_threaded_defaults()  # as `pointface fit` runs, before numpy loads
 
-from common import ROOT, SHARED, machine, markdown_table, write_section
+import argparse  # noqa: E402
+import time  # noqa: E402
 
-from pointface.camera import KINECT_V1, KINECT_V2
-from pointface.depth import DepthMap, check_depth_map
-from pointface.evaluation import shape_rmse
-from pointface.fitting import FitOptions, fit
-from pointface.models import load_model
-from pointface.pose import Pose
-from pointface.synth import random_pose, random_scene, synthesize, synthesize_non_face
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from common import ROOT, SHARED, machine, markdown_table, write_section  # noqa: E402
+
+from pointface.camera import KINECT_V1, KINECT_V2  # noqa: E402
+from pointface.depth import DepthMap, check_depth_map  # noqa: E402
+from pointface.evaluation import shape_rmse  # noqa: E402
+from pointface.fitting import FitOptions, fit  # noqa: E402
+from pointface.models import load_model  # noqa: E402
+from pointface.pose import Pose  # noqa: E402
+from pointface.synth import random_pose, random_scene, synthesize, synthesize_non_face  # noqa: E402
 
 ICT = SHARED / "models" / "ict-facekit" / "FaceXModel"
 CAMERAS = {"kinect-v1": KINECT_V1, "kinect-v2": KINECT_V2}

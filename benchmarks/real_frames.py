@@ -12,20 +12,24 @@ only, first 10 components, in sigmas) of one person's frames against those betwe
 """
 from __future__ import annotations
 
-import argparse
-import json
-import sys
-import time
+from pointface.threads import single_threaded_defaults
 
-import numpy as np
-import pandas as pd
+single_threaded_defaults()  # as `pointface fit` runs, before numpy loads
 
-from common import ROOT, SHARED, machine, markdown_table, write_section
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
 
-from pointface.camera import backproject, load_intrinsics_json
-from pointface.depth import load_depth
-from pointface.fitting import FitOptions, fit_scan
-from pointface.models import load_model
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from common import ROOT, SHARED, machine, markdown_table, write_section  # noqa: E402
+
+from pointface.camera import backproject, load_intrinsics_json  # noqa: E402
+from pointface.depth import load_depth  # noqa: E402
+from pointface.fitting import FitOptions, fit_scan  # noqa: E402
+from pointface.models import load_model  # noqa: E402
 
 FACES = SHARED / "data" / "kinect2-faces"
 PCL = SHARED / "data" / "pcl-person-kinect1" / "person_depth_mm.png"

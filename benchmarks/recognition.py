@@ -11,23 +11,27 @@ probes; the gate is calibrated to 5 % false rejection on the enrolled frames alo
 """
 from __future__ import annotations
 
-import argparse
-import itertools
-import tempfile
-import time
-from pathlib import Path
+from pointface.threads import single_threaded_defaults
 
-import numpy as np
-import pandas as pd
+single_threaded_defaults()  # as `pointface fit` runs, before numpy loads
 
-from common import ROOT, SHARED, machine, markdown_table, write_section
+import argparse  # noqa: E402
+import itertools  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
-from pointface.dataset import fit_dataset, person_frames, read_fit_table, write_fit_table
-from pointface.evaluation import fit_people, open_set_protocol
-from pointface.fitting import FitOptions, FitResult
-from pointface.models import load_model
-from pointface.pose import Pose
-from pointface.recognition import CLASSIFIERS, Gallery
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from common import ROOT, SHARED, machine, markdown_table, write_section  # noqa: E402
+
+from pointface.dataset import fit_dataset, person_frames, read_fit_table, write_fit_table  # noqa: E402
+from pointface.evaluation import fit_people, open_set_protocol  # noqa: E402
+from pointface.fitting import FitOptions, FitResult  # noqa: E402
+from pointface.models import load_model  # noqa: E402
+from pointface.pose import Pose  # noqa: E402
+from pointface.recognition import CLASSIFIERS, Gallery  # noqa: E402
 
 FACES = SHARED / "data" / "kinect2-faces"
 OUT = ROOT / "benchmarks" / "out"

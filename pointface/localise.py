@@ -50,7 +50,7 @@ TARGET_RADIUS_MM = 140.0    # scan kept around a candidate for its alignment
 # (distance mm, iterations, occluder margin mm) of the quick alignment's ICP stages
 # (max correspondence distance mm, iterations, occluder margin mm or None): the coarse stage runs
 # for every hypothesis, the fine one only for the REFINED best after it (most are far off).
-ICP_STAGES = ((25.0, 10, None), (10.0, 10, 8.0))
+ICP_STAGES = ((25.0, 15, None), (10.0, 10, 8.0))
 REFINED = 10
 OCCLUDED_FREE_SHARE = 0.3   # a hand or a beard may hide this much of a face before it counts against it
 MAX_OCCLUDED_SHARE = 0.6    # more hidden than this is no verified face
