@@ -281,7 +281,7 @@ class _Verifier:
         normals = vertex_normals(model.mean, model.triangles)
         self.vertices = model.mean[inner[::stride]] @ MODEL_TO_CAMERA.T   # camera axes, unposed
         self.vertex_normals = normals[inner[::stride]] @ MODEL_TO_CAMERA.T
-        self.tip = model.mean[model.nose_tip] @ MODEL_TO_CAMERA.T
+        self.tip = model.mean[model.nose_anchor] @ MODEL_TO_CAMERA.T
         self._targets = {}
 
     def _target(self, u: int, v: int):
@@ -433,7 +433,7 @@ def localise(depth: DepthMap, model, options: LocaliseOptions = LocaliseOptions(
     for h in hypotheses:
         if len(faces) >= max_faces:
             break
-        tip = h.pose.apply(model.mean[[model.nose_tip]])[0]
+        tip = h.pose.apply(model.mean[[model.nose_anchor]])[0]
         if _doubts(h, options) or any(np.linalg.norm(tip - t) < NOSE_SPACING_MM for t in tips):
             continue
         region = face_region(cleaned, model, h.pose, options)
@@ -469,7 +469,7 @@ def face_region(depth: DepthMap, model, pose: Pose, options: LocaliseOptions = L
     behind it along the face's own axis (the model crop's rule, so both cover the same face),
     cropped to their bounding box. None if fewer than MIN_VALID_PIXELS remain."""
     k = depth.intrinsics
-    tip_cam = pose.apply(model.mean[[model.nose_tip]])[0]
+    tip_cam = pose.apply(model.mean[[model.nose_anchor]])[0]
     u0, v0 = k.fx * tip_cam[0] / tip_cam[2] + k.cx, k.fy * tip_cam[1] / tip_cam[2] + k.cy
     r = options.face_radius_mm * k.fx / max(tip_cam[2] - options.face_radius_mm, 100.0)
     h, w = depth.shape
@@ -479,7 +479,7 @@ def face_region(depth: DepthMap, model, pose: Pose, options: LocaliseOptions = L
     points = backproject(k, uu, vv, depth.depth_mm[vv, uu])
     # Back into the (unscaled) model frame: q = (R B)^T (p - t).
     q = (points - np.asarray(pose.translation_mm)) @ (pose.rotation @ MODEL_TO_CAMERA)
-    tip = model.mean[model.nose_tip]
+    tip = model.mean[model.nose_anchor]
     inside = ((np.linalg.norm(q - tip, axis=1) <= options.face_radius_mm)
               & (tip[2] - q[:, 2] <= options.face_depth_mm))
     if inside.sum() < MIN_VALID_PIXELS:

@@ -152,3 +152,19 @@ def test_worker_processes_get_one_thread_unless_the_user_chose(monkeypatch):
         seen = subprocess.run(probe, capture_output=True, text=True, check=True).stdout.split()
     assert seen == ["1", "3"]
     assert "OMP_NUM_THREADS" not in os.environ and os.environ["OPENBLAS_NUM_THREADS"] == "3"
+
+
+def _worker_environment():
+    import os
+
+    return os.environ.get("OMP_NUM_THREADS"), os.environ.get("MALLOC_TRIM_THRESHOLD_")
+
+
+def test_local_dask_workers_fit_single_threaded_without_malloc_trimming():
+    """Dask's nannies set MALLOC_TRIM_THRESHOLD_=65536 by default, which made every fit 18 %
+    slower; `local:N` workers start without it, with one OpenMP thread."""
+    pytest.importorskip("dask.distributed")
+    from pointface.pipeline import dask_client
+
+    with dask_client("local:1") as client:
+        assert client.submit(_worker_environment, pure=False).result() == ("1", None)

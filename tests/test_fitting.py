@@ -46,9 +46,7 @@ def test_gauss_newton_recovers_ict_shape(ict_model):
     true_alpha = truth["shape_coefficients"]
     assert shape_rmse(ict_model, result.shape_coefficients, true_alpha) < \
         0.6 * shape_rmse(ict_model, np.zeros(1), true_alpha)
-    # Pitch trades against shape in 20 components: seeds 4-7 come out 0.3-2.1 deg off, with the
-    # nose tip at iBUG 30 as at the pronasale; a lost pose is tens of degrees.
-    assert _pose_error(result, truth) < 2.5
+    assert _pose_error(result, truth) < 2.0
 
 
 def test_hair_pulls_nothing_out_of_shape(procedural_model):

@@ -90,8 +90,9 @@ def test_statismo_fixtures(name):
 def test_ict_subset(ict_model):
     m = ict_model
     assert m.n_components == 20 and _orthonormal(m)
-    # The pronasale (the most anterior skin vertex), not iBUG 30 (4857), 3 mm above it.
-    assert m.nose_tip == 4841
+    # The tip is the pronasale (the most anterior skin vertex); iBUG 30, 3 mm above it, is
+    # what localisation and fitting anchor.
+    assert m.nose_tip == 4841 and m.nose_anchor == 4857
     skin = np.unique(m.triangles)
     near = skin[np.linalg.norm(m.mean[skin] - m.mean[4857], axis=1) < 10]
     assert m.mean[m.nose_tip, 2] == m.mean[near, 2].max()
@@ -162,9 +163,9 @@ def test_landmarks_carried_over_to_another_face_model():
 
     other = load_model("procedural")
     found = transfer_landmarks(other.mean, geometric_nose_tip(other.mean))
-    assert set(found) == set(other.landmarks)
-    for name, index in found.items():
-        assert np.linalg.norm(other.mean[index] - other.mean[other.landmarks[name]]) < 10, name
+    assert set(found) == set(other.landmarks) | {"nose_anchor"}  # the reference's anchor too
+    for name in other.landmarks:
+        assert np.linalg.norm(other.mean[found[name]] - other.mean[other.landmarks[name]]) < 10, name
 
 
 def test_forcing_a_layout(tmp_path):

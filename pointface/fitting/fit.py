@@ -10,6 +10,7 @@ from ..depth import DepthMap
 from ..errors import InputError
 from ..localise import LocaliseOptions, localise, nose_near
 from ..models import MorphableModel
+from ..models.base import NOSE_ANCHOR
 from ..pose import Pose
 from .icp import coarse_align
 from .problem import FitProblem
@@ -80,11 +81,12 @@ def fit_scan(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOp
         # The scan's nose next to the aligned mean face's as a soft reference point: without
         # it a 20-component face slides 10-20 mm along a real face on about 1 frame in 7.
         cue = None
-        if options.landmarks_px is None and "nose_tip" in model.landmarks:
-            near = nose_near(face, hypothesis.pose.apply(model.mean[[model.nose_tip]])[0])
+        anchor = NOSE_ANCHOR if NOSE_ANCHOR in model.landmarks else "nose_tip"
+        if options.landmarks_px is None and anchor in model.landmarks:
+            near = nose_near(face, hypothesis.pose.apply(model.mean[[model.nose_anchor]])[0])
             cue = near[1] if near is not None else None
         cued = cue is not None
-        attempt = (replace(options, landmarks_px={"nose_tip": cue},
+        attempt = (replace(options, landmarks_px={anchor: cue},
                            landmark_weight=NOSE_CUE_WEIGHT) if cued else options)
         result = _fit_face(face, model, attempt, hypothesis.pose, range_mm, progress,
                            {**common, "localisation": where}, start, located_s, nose_cue=cued)

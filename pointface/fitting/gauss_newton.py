@@ -113,7 +113,7 @@ def gauss_newton_fit(problem: FitProblem, start: Pose, schedule: GaussNewtonSche
     iterations = 0
     total = sum(level.iterations for level in schedule.levels)
     info = {"iterations": 0, "levels": []}
-    tip_height = model.mean[model.nose_tip, 1]
+    tip_height = model.mean[model.nose_anchor, 1]
     occluded = np.zeros(surface.shape, bool)
     for level in schedule.levels:
         subset = np.arange(0, len(problem.crop), level.stride)

@@ -103,7 +103,7 @@ def assess(problem, pose: Pose, alpha, beta, icp_fitness: float, metrics: dict,
     r, points, n_visible = _inner_face_residuals(problem, pose, alpha, beta)
     # Residual limits grow with the sensor's noise beyond REFERENCE_DEPTH_MM (at 1.5 m a Kinect
     # v1 is ~2.3x as noisy as at 0.9 m: a good fit there has residuals a near one would not).
-    z_nose = float(pose.apply(problem.model.mean[[problem.model.nose_tip]])[0, 2])
+    z_nose = float(pose.apply(problem.model.mean[[problem.model.nose_anchor]])[0, 2])
     factor = noise_factor(z_nose)
     inlier_mm = limits.inlier_mm * factor
     max_residual_mm = limits.max_robust_residual_mm * factor
@@ -164,7 +164,7 @@ def assess(problem, pose: Pose, alpha, beta, icp_fitness: float, metrics: dict,
     # of the labelled nose had a candidate of >= 15.9 mm prominence within 15 mm).
     model = problem.model
     nose = pose.apply(model.instance(alpha, beta if len(beta) else None,
-                                     vertices=[model.nose_tip]))[0]
+                                     vertices=[model.nose_anchor]))[0]
     checks["nose_prominence_mm"] = nose_prominence(problem.scan, nose)
     if checks["nose_prominence_mm"] < limits.min_nose_prominence_mm:
         reasons.append(f"no nose in the scan where the fit put one (prominence "

@@ -11,6 +11,7 @@ import numpy as np
 CROP_RADIUS_MM = 100.0
 CROP_DEPTH_MM = 70.0
 INNER_FACE_RADIUS_MM = 75.0
+NOSE_ANCHOR = "nose_anchor"  # landmark name: see MorphableModel.nose_anchor
 
 
 @dataclass(frozen=True, eq=False)
@@ -82,9 +83,21 @@ class MorphableModel:
 
     @property
     def nose_tip(self) -> int:
+        """The nose tip landmark (the most anterior point, where people label it), else the most
+        anterior vertex."""
         if "nose_tip" in self.landmarks:
             return int(self.landmarks["nose_tip"])
         return int(np.argmax(self.mean[:, 2]))
+
+    @property
+    def nose_anchor(self) -> int:
+        """The vertex that localisation and fitting put on the scan's nose candidate, which is
+        the peak of prominence over ~20 mm of surroundings, not the tip itself: the "nose_anchor"
+        landmark where the model has one (ICT: iBUG point 30, 3 mm up the ridge), else the tip.
+        Anchoring the tip instead cost real-frame recognition 3 points (82.2 -> 79.3 %)."""
+        if NOSE_ANCHOR in self.landmarks:
+            return int(self.landmarks[NOSE_ANCHOR])
+        return self.nose_tip
 
     def summary(self) -> dict:
         return {
@@ -156,7 +169,7 @@ def validated(model: MorphableModel, source: str) -> MorphableModel:
 def with_default_regions(model: MorphableModel) -> MorphableModel:
     """Add the "crop" and "inner_face" regions where the loader did not define them."""
     regions = dict(model.regions)
-    tip = model.nose_tip
+    tip = model.nose_anchor
     if "crop" not in regions:
         base = regions.get("face", np.ones(model.n_vertices, bool))
         regions["crop"] = base & crop_by_depth(model.mean, tip)

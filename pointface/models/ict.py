@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ModelError
-from .base import MorphableModel
+from .base import NOSE_ANCHOR, MorphableModel
 
 MM_PER_CM = 10.0
 # Vertex ranges from ICT-FaceKit's README: the face area (with ears and the front of the neck),
@@ -24,10 +24,9 @@ PRONASALE_SEARCH_MM = 10.0
 
 
 def pronasale(mean_mm: np.ndarray, skin: np.ndarray, near: int) -> int:
-    """The nose tip as a depth camera sees it: the most anterior skin vertex (face toward +z)
-    within PRONASALE_SEARCH_MM of iBUG point 30. iBUG 30 is a 2-D annotation convention and sits
-    3 mm above the tip on the ICT mean; labelled Kinect v2 nose tips (kinect2-faces) lie at the
-    most anterior point, and so does the localiser's nose candidate."""
+    """The nose tip as people label it on depth: the most anterior skin vertex (face toward +z)
+    within PRONASALE_SEARCH_MM of iBUG point 30, which sits 3 mm above it on the ICT mean
+    (kinect2-faces: the fitted tip's median error 4.1 mm at iBUG 30, 2.6 mm here)."""
     close = skin[np.linalg.norm(mean_mm[skin] - mean_mm[near], axis=1) <= PRONASALE_SEARCH_MM]
     return int(close[np.argmax(mean_mm[close, 2])])
 
@@ -106,6 +105,9 @@ def load(folder: Path) -> MorphableModel:
     n = len(neutral)
     triangles = read_obj_triangles(neutral_path, HEAD_END)
     if "nose_tip" in landmarks:
+        # iBUG 30 stays the anchor of localisation and fitting (MorphableModel.nose_anchor);
+        # the nose tip a user labels is the pronasale.
+        landmarks[NOSE_ANCHOR] = landmarks["nose_tip"]
         landmarks["nose_tip"] = pronasale(neutral * MM_PER_CM, np.unique(triangles), landmarks["nose_tip"])
     # The skin (face, head, neck): the crop by depth behind the nose tip then drops ears, neck and
     # the back of the head. (The face area alone leaves out pieces in front of the eyes.)
