@@ -67,7 +67,7 @@ def fit_row(result, *, person: str | None = None, error: str | None = None, scan
         for key in ("rmse_mm", "coverage", "relative_error_percent"):
             row[key] = float(result.metrics.get(key, np.nan))
     for key in ("inlier_share", "robust_residual_mm"):
-        if key in result.checks:
+        if result.checks.get(key) is not None:  # None: too few inliers to tell (quality.py)
             row[key] = float(result.checks[key])
     row.update({k: float(v) for k, v in result.timings.items()})
     return row

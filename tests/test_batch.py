@@ -168,3 +168,20 @@ def test_local_dask_workers_fit_single_threaded_without_malloc_trimming():
 
     with dask_client("local:1") as client:
         assert client.submit(_worker_environment, pure=False).result() == ("1", None)
+
+
+def test_a_fit_with_too_few_inliers_for_a_residual_still_gets_its_row():
+    """quality.assess leaves robust_residual_mm None when fewer than 20 vertices found the scan;
+    the table row must say nothing there instead of failing the whole batch (it did)."""
+    from pointface.dataset import fit_row
+    from pointface.fitting.result import FitResult
+    from pointface.pose import Pose
+
+    result = FitResult(shape_coefficients=(), expression_coefficients=(), pose=Pose(), metrics={},
+                       initial_metrics={}, method="gauss-newton", model_name="m", model_path="",
+                       model_fingerprint="f", timings={"fit_s": 0.2}, status="implausible",
+                       reasons=("fewer than 20 of the face's vertices found the scan",),
+                       checks={"inlier_share": 0.0, "robust_residual_mm": None})
+    row = fit_row(result, person="p", scan="s.png")
+    assert row["status"] == "implausible" and row["inlier_share"] == 0.0
+    assert "robust_residual_mm" not in row
