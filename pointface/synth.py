@@ -131,7 +131,8 @@ def random_pose(model: MorphableModel, shape_mm: np.ndarray, intrinsics: Intrins
     u = intrinsics.cx + rng.uniform(-40, 40)
     v = intrinsics.cy + rng.uniform(-30, 30)
     target = np.array([(u - intrinsics.cx) * z / intrinsics.fx, (v - intrinsics.cy) * z / intrinsics.fy, z])
-    t = target - base.apply(shape_mm[model.nose_tip][None])[0]
+    # The anchor, not the tip landmark: the scenes stay those of the earlier benchmarks.
+    t = target - base.apply(shape_mm[model.nose_anchor][None])[0]
     return Pose(tuple(float(r) for r in rotation), tuple(float(x) for x in t), 1.0)
 
 
@@ -246,7 +247,7 @@ def synthesize_non_face(kind: str, *, rng: np.random.Generator, intrinsics: Intr
 def _hair_offsets(model: MorphableModel, shape: np.ndarray, hair_mm: float) -> np.ndarray:
     """Per-vertex thickness (n,) mm of hair over the forehead and crown, above a hairline 50 mm
     over the nose tip, with gentle lumps."""
-    hairline = shape[model.nose_tip, 1] + 50.0
+    hairline = shape[model.nose_anchor, 1] + 50.0
     ramp = np.clip((shape[:, 1] - hairline) / 15.0, 0.0, 1.0)
     lumps = 1.0 + 0.3 * np.sin(shape[:, 0] / 7.0) * np.sin(shape[:, 2] / 9.0)
     return hair_mm * ramp * lumps
@@ -390,7 +391,7 @@ def _face_anchors(model: MorphableModel, shape: np.ndarray) -> _Face:
     used = np.zeros(len(shape), bool)
     used[np.asarray(model.triangles).ravel()] = True
     skin = shape[used]
-    nose = shape[model.nose_tip]
+    nose = shape[model.nose_anchor]
     front = skin[skin[:, 2] > nose[2] - 80.0]
     points = {"nose_tip": nose}
     for name, offset in LANDMARK_GUESS_MM.items():
@@ -423,13 +424,13 @@ def _scene_image(model, shape, pose, intrinsics, renderer, pixels, hair_mm, sens
             for name, seed in zip(_PARTS, rng.integers(0, 2 ** 63 - 1, size=len(_PARTS)))}
     face = _face_anchors(model, shape)
     cam = pose.apply(shape)
-    nose_cam = cam[model.nose_tip]
+    nose_cam = cam[model.nose_anchor]
     layers = [renderer.render(cam, model.triangles, normals=True)]
     draws = {}
 
     # Hair, fringe and beard: one shell over the skin, each vertex pushed out by the thickest.
     n_model = vertex_normals(shape, model.triangles)
-    if n_model[model.nose_tip, 2] < 0:
+    if n_model[model.nose_anchor, 2] < 0:
         n_model = -n_model  # inward winding (BFM 2009): hair must grow outward all the same
     shell = np.zeros(len(shape))
     if hair_mm > 0:
