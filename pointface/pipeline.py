@@ -96,19 +96,9 @@ def fit_many(paths, model_path, options: FitOptions, *, intrinsics_spec, preproc
                     on_done(item)
         return results
     if workers > 1 and len(jobs) > 1:
-        from concurrent.futures import ProcessPoolExecutor, as_completed
+        from concurrent.futures import as_completed
 
-        import multiprocessing
-
-        # Not fork: a child forked from a process whose OpenMP/Open3D threads are running can
-        # deadlock (seen with open3d 0.18); forkserver children start from a clean process.
-        from .threads import single_threaded_children
-
-        method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-        # One thread per worker, like Dask's: two workers with two OpenMP threads each on two
-        # cores fought over them (1.15-1.39x instead of up to 2x).
-        with single_threaded_children(), ProcessPoolExecutor(
-                max_workers=workers, mp_context=multiprocessing.get_context(method)) as pool:
+        with local_pool(workers) as pool:
             futures = {pool.submit(_fit_job, job): i for i, job in enumerate(jobs)}
             for future in as_completed(futures):
                 results[futures[future]] = future.result()
@@ -120,6 +110,24 @@ def fit_many(paths, model_path, options: FitOptions, *, intrinsics_spec, preproc
             if on_done:
                 on_done(results[i])
     return results
+
+
+def local_pool(workers: int):
+    """A ProcessPoolExecutor of `workers` fresh processes with one OpenMP/BLAS thread each."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    import multiprocessing
+
+    from .threads import single_threaded_defaults
+
+    # Not fork: a child forked from a process whose OpenMP/Open3D threads are running can
+    # deadlock (seen with open3d 0.18); forkserver children start from a clean process.
+    method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+    # One thread per worker, like Dask's: two workers with two OpenMP threads each on two cores
+    # fought over them (1.15-1.39x instead of up to 2x). Set in each worker before its first job
+    # imports numpy or Open3D (a forkserver's children inherit the server's environment, not ours).
+    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context(method),
+                               initializer=single_threaded_defaults)
 
 
 @contextmanager
@@ -141,11 +149,9 @@ def dask_client(scheduler: str):
 
         # Dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536 (to return memory to
         # the system), which pins glibc's mmap threshold: every array over 128 kB is then mapped
-        # and unmapped afresh, and a fit took 18 % longer (27 real frames: 7.5 -> 8.8 s).
-        environ = {name: value for name, value in
-                   dask.config.get("distributed.nanny.pre-spawn-environ", {}).items()
-                   if name != "MALLOC_TRIM_THRESHOLD_"}
-        with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}), \
+        # and unmapped afresh, and a fit took 18 % longer (27 real frames: 7.5 -> 8.8 s). None
+        # unsets a variable there (distributed.nanny._get_env_variables).
+        with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}), \
                 LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                              dashboard_address=None) as cluster, Client(cluster) as client:
             yield client

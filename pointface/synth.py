@@ -15,6 +15,7 @@ import numpy as np
 from .camera import KINECT_V1, Intrinsics, project
 from .mesh import vertex_normals
 from .models import MorphableModel
+from .models.base import NOSE_ANCHOR
 from .pose import MODEL_TO_CAMERA, Pose, rotation_matrix
 from .render import pixel_grid, DepthRenderer
 
@@ -195,8 +196,10 @@ def synthesize(model: MorphableModel, *, rng: np.random.Generator, coefficients=
         image, draws = _scene_image(model, shape, pose, intrinsics, renderer, (u, v), hair_mm,
                                     sensor, scene, rng)
     scan = np.clip(np.round(image), 0, 65535).astype(np.uint16)
+    # The anchor is the fit's own point, not a landmark anyone labels: a truth file stays usable
+    # as --landmarks with models that have none.
     landmarks_px = {name: [float(x) for x in project(intrinsics, cam[i][None])[0]]
-                    for name, i in model.landmarks.items()}
+                    for name, i in model.landmarks.items() if name != NOSE_ANCHOR}
     truth = {
         "model": {"name": model.name, "source": model.source, "fingerprint": model.fingerprint},
         "shape_coefficients": coefficients.tolist(),

@@ -9,28 +9,13 @@ read when numpy and Open3D load, so this must run first; a value the user set is
 from __future__ import annotations
 
 import os
-from contextlib import contextmanager
 
 VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def single_threaded_defaults() -> None:
-    """Set each variable to 1 unless it is set already (for this process and its children)."""
+    """Set each variable to 1 unless it is set already (for this process and its children; a
+    worker pool's initializer, see pipeline.local_pool)."""
     for name in VARIABLES:
         os.environ.setdefault(name, "1")
 
-
-@contextmanager
-def single_threaded_children():
-    """Within the block, processes started from here get one thread each (unless the user set
-    the variables); the parent's own environment is restored afterwards."""
-    saved = {name: os.environ.get(name) for name in VARIABLES}
-    single_threaded_defaults()
-    try:
-        yield
-    finally:
-        for name, value in saved.items():
-            if value is None:
-                os.environ.pop(name, None)
-            else:
-                os.environ[name] = value

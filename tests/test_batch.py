@@ -1,6 +1,5 @@
 """Many scans into one table: folders and patterns, a row per scan, resume after a kill, Dask."""
 import json
-import sys
 
 import numpy as np
 import pandas as pd
@@ -136,38 +135,37 @@ def test_resume_after_a_torn_line_keeps_every_finished_row(people, tmp_path):
     assert again.exit_code == 0 and len(pd.read_csv(table)) == 2
 
 
-def test_worker_processes_get_one_thread_unless_the_user_chose(monkeypatch):
-    """Processes started inside single_threaded_children get OMP_NUM_THREADS=1 (two workers with
-    two OpenMP threads each fought over two cores); the user's own value wins; the parent's
-    environment comes back as it was."""
-    import os
-    import subprocess
-
-    from pointface.threads import single_threaded_children
+def test_local_workers_get_one_thread_unless_the_user_chose(monkeypatch):
+    """The worker pool fit_many uses sets OMP_NUM_THREADS=1 in every worker (two workers with two
+    OpenMP threads each fought over two cores); a value the user set wins."""
+    from pointface.pipeline import local_pool
 
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", "3")
-    probe = [sys.executable, "-c", "import os; print(os.environ.get('OMP_NUM_THREADS'), os.environ.get('OPENBLAS_NUM_THREADS'))"]
-    with single_threaded_children():
-        seen = subprocess.run(probe, capture_output=True, text=True, check=True).stdout.split()
-    assert seen == ["1", "3"]
-    assert "OMP_NUM_THREADS" not in os.environ and os.environ["OPENBLAS_NUM_THREADS"] == "3"
-
-
-def _worker_environment():
     import os
 
-    return os.environ.get("OMP_NUM_THREADS"), os.environ.get("MALLOC_TRIM_THRESHOLD_")
+    # os.getenv itself, not a helper from this module: importing the tests (and through them
+    # pointface.cli) in the worker would set the variable there by itself.
+    with local_pool(2) as pool:
+        seen = [pool.submit(os.getenv, name).result() for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")]
+    assert seen == ["1", "3"]
+
+
+def _worker_environment(*names):
+    import os
+
+    return tuple(os.environ.get(name) for name in names)
 
 
 def test_local_dask_workers_fit_single_threaded_without_malloc_trimming():
     """Dask's nannies set MALLOC_TRIM_THRESHOLD_=65536 by default, which made every fit 18 %
-    slower; `local:N` workers start without it, with one OpenMP thread."""
+    slower; `local:N` workers start without it (and with Dask's own one OpenMP thread)."""
     pytest.importorskip("dask.distributed")
     from pointface.pipeline import dask_client
 
     with dask_client("local:1") as client:
-        assert client.submit(_worker_environment, pure=False).result() == ("1", None)
+        assert client.submit(_worker_environment, "OMP_NUM_THREADS", "MALLOC_TRIM_THRESHOLD_",
+                             pure=False).result() == ("1", None)
 
 
 def test_a_fit_with_too_few_inliers_for_a_residual_still_gets_its_row():

@@ -16,10 +16,13 @@ LAYOUTS = ("bfm2009", "face3d", "deep3d", "statismo", "flame", "npz")
 
 
 def _ibug68(model) -> np.ndarray:
+    """iBUG's 68 points; point 30 is the nose anchor where the model has one (ICT's own point
+    30, which the loaders of these layouts read back as both tip and anchor)."""
     idx = (np.arange(68) * 7) % model.n_vertices
     for name, i in IBUG.items():
         if name in model.landmarks:
             idx[i] = model.landmarks[name]
+    idx[IBUG["nose_tip"]] = model.nose_anchor
     return idx
 
 
