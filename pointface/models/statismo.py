@@ -17,7 +17,10 @@ BFM2017_NOSE_TIP = 8156
 LANDMARK_NAMES = {"center.nose.tip": "nose_tip", "right.eye.corner_outer": "eye_outer_right",
                   "left.eye.corner_outer": "eye_outer_left", "right.eye.corner_inner": "eye_inner_right",
                   "left.eye.corner_inner": "eye_inner_left", "right.lips.corner": "mouth_right",
-                  "left.lips.corner": "mouth_left"}
+                  "left.lips.corner": "mouth_left",
+                  # not BFM's: the fit's nose anchor (models/base.py), so that a model pointface
+                  # writes in this layout fits as it did (export.py)
+                  "pointface.nose.anchor": "nose_anchor"}
 
 
 def load(path: Path) -> MorphableModel:
