@@ -47,7 +47,6 @@ NEARNESS_WINDOW_MM = 60.0    # nearness is judged against the nearest point this
 NOSE_NEARNESS = 0.5          # prominence traded per mm behind that nearest point
 MIN_PROMINENCE_MM = 1.5
 TARGET_RADIUS_MM = 140.0    # scan kept around a candidate for its alignment
-# (distance mm, iterations, occluder margin mm) of the quick alignment's ICP stages
 # (max correspondence distance mm, iterations, occluder margin mm or None): the coarse stage runs
 # for every hypothesis, the fine one only for the REFINED best after it (most are far off).
 ICP_STAGES = ((25.0, 15, None), (10.0, 10, 8.0))
