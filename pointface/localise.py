@@ -47,6 +47,9 @@ NEARNESS_WINDOW_MM = 60.0    # nearness is judged against the nearest point this
 NOSE_NEARNESS = 0.5          # prominence traded per mm behind that nearest point
 MIN_PROMINENCE_MM = 1.5
 TARGET_RADIUS_MM = 140.0    # scan kept around a candidate for its alignment
+TARGET_POINTS = 2000        # and thinned to about this many points
+FACE_POINTS = 400           # vertices of the mean face's inner crop that score an alignment,
+ICP_FACE_POINTS = 200       # and that are aligned (on real frames as good as 400, at 3/4 the time)
 # (max correspondence distance mm, iterations, occluder margin mm or None): the coarse stage runs
 # for every hypothesis, the fine one only for the REFINED best after it (most are far off).
 ICP_STAGES = ((25.0, 15, None), (10.0, 10, 8.0))
@@ -75,7 +78,7 @@ class LocaliseOptions:
     min_inlier_share, max_free_space_share : the best hypothesis must clear both to be a face
     """
 
-    max_candidates: int = 6
+    max_candidates: int = 10
     yaw_starts_deg: tuple = (0.0, -30.0, 30.0, -60.0, 60.0)
     inlier_mm: float = 6.0
     free_space_mm: float = 15.0
@@ -203,7 +206,7 @@ def nose_candidates(depth: DepthMap, labels: np.ndarray,
     minus the point's depth, less NOSE_NEARNESS per mm behind the nearest point close around
     (hair on a forehead tilted forward, a chin on a bowed head stand out too, but lie further
     back than the nose or are wider)."""
-    from scipy.ndimage import find_objects, gaussian_filter, maximum_filter, minimum_filter
+    from scipy.ndimage import find_objects, maximum_filter
 
     fx = depth.intrinsics.fx
     found = []
@@ -221,16 +224,13 @@ def nose_candidates(depth: DepthMap, labels: np.ndarray,
         if mask.sum() < 0.3 * (80.0 * px_per_mm) ** 2:
             continue
         sigma = NOSE_CONTEXT_MM * px_per_mm
-        # Outside the frame counts as missing (mode="constant"): a crop's edge is no nose.
-        support = gaussian_filter(mask.astype(float), sigma, mode="constant")
-        surroundings = gaussian_filter(d, sigma, mode="constant") / np.maximum(support, 1e-9)
         window = max(3, int(round(2 * NEARNESS_WINDOW_MM * px_per_mm)) | 1)
-        nearest = minimum_filter(np.where(mask, d, np.inf), size=window)
-        score = surroundings - d - NOSE_NEARNESS * (d - nearest)
+        surroundings, support, nearest = _surroundings(d, mask, sigma, window)
+        score = surroundings - d - NOSE_NEARNESS * np.where(mask, d - nearest, 0.0)
         # Points with most of their surroundings missing lie on the rim (a profile's nose does
-        # too, but the start rotations of other candidates reach it).
+        # too, but the start rotations of other candidates reach it); nor is the frame's edge a
+        # nose: what lies beyond it is unknown, not background.
         score[~mask | (support < 0.4)] = -np.inf
-        # Nor is the frame's edge: what lies beyond it is unknown, not background.
         edge = int(np.ceil(sigma))
         rows0, cols0 = box[0].start, box[1].start
         h, w = depth.shape
@@ -241,9 +241,62 @@ def nose_candidates(depth: DepthMap, labels: np.ndarray,
         spacing = max(3, int(round(2 * NOSE_SPACING_MM * px_per_mm)) | 1)
         peaks = (score == maximum_filter(score, size=spacing)) & (score > MIN_PROMINENCE_MM)
         for v, u in zip(*np.nonzero(peaks)):
-            found.append((float(score[v, u]), int(u + box[1].start), int(v + box[0].start)))
+            found.append((float(score[v, u]), int(u + cols0), int(v + rows0)))
     found.sort(reverse=True)
     return found[:max_candidates]
+
+
+COARSE_SIGMA_PX = 3.0  # surroundings are smoothed on cells of sigma / this many pixels (at least 1)
+
+
+def _surroundings(d: np.ndarray, mask: np.ndarray, sigma_px: float,
+                  window_px: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For every pixel of one segment: the segment's Gaussian-weighted mean depth around it
+    (sigma_px; outside the frame counts as missing), the weight of the segment in that mean
+    (support, 0..1) and the nearest depth within window_px.
+
+    A face at 1 m on a 640x480 frame has sigma ~10 px: the means are taken on cells of about
+    sigma / COARSE_SIGMA_PX pixels (block sums, then the Gaussian there) and interpolated back,
+    which costs a ninth of the full-resolution filters. Measured on 20 hard simulated frames and
+    17 real crops: the same candidates, prominence 0.02 mm apart in the median (0.3 mm at the
+    95th percentile)."""
+    from scipy.ndimage import gaussian_filter, minimum_filter
+
+    f = max(1, int(sigma_px // COARSE_SIGMA_PX))
+    far = np.where(mask, d, np.inf)
+    if f == 1:
+        support = gaussian_filter(mask.astype(float), sigma_px, mode="constant")
+        total = gaussian_filter(d, sigma_px, mode="constant")
+        return (total / np.maximum(support, 1e-9), support,
+                minimum_filter(far, size=window_px))
+    h, w = d.shape
+    rows, cols = -(-h // f), -(-w // f)
+    pad = ((0, rows * f - h), (0, cols * f - w))
+
+    def cells(image, reduce, fill):  # one axis at a time: much faster than axis=(1, 3)
+        blocks = np.pad(image, pad, constant_values=fill).reshape(rows, f, cols, f)
+        return reduce(reduce(blocks, axis=3), axis=1)
+
+    weight = gaussian_filter(cells(mask.astype(float), np.sum, 0.0), sigma_px / f, mode="constant")
+    total = gaussian_filter(cells(d, np.sum, 0.0), sigma_px / f, mode="constant")
+    nearest = minimum_filter(cells(far, np.min, np.inf), size=max(3, -(-window_px // f) | 1))
+    # Cell i's centre is pixel f * i + (f - 1) / 2: interpolate linearly between centres.
+    def axis(n, cells_n):
+        x = np.clip((np.arange(n) - (f - 1) / 2) / f, 0, cells_n - 1)
+        i0 = np.minimum(x.astype(int), cells_n - 1)
+        i1 = np.minimum(i0 + 1, cells_n - 1)
+        return i0, i1, x - i0
+
+    r0, r1, a = axis(h, rows)
+    c0, c1, b = axis(w, cols)
+
+    def upsample(coarse):
+        by_row = coarse[r0] * (1 - a)[:, None] + coarse[r1] * a[:, None]
+        return by_row[:, c0] * (1 - b) + by_row[:, c1] * b
+
+    total, weight = upsample(total), upsample(weight)
+    nearest = np.repeat(np.repeat(nearest, f, axis=0), f, axis=1)[:h, :w]
+    return total / np.maximum(weight, 1e-9), weight / (f * f), nearest
 
 
 def nose_near(face: DepthMap, point_mm: np.ndarray,
@@ -276,7 +329,7 @@ class _Verifier:
         self.depth = depth
         self.options = options
         inner = np.flatnonzero(model.regions["inner_face"])
-        stride = max(1, len(inner) // 400)
+        stride = max(1, len(inner) // FACE_POINTS)
         normals = vertex_normals(model.mean, model.triangles)
         self.vertices = model.mean[inner[::stride]] @ MODEL_TO_CAMERA.T   # camera axes, unposed
         self.vertex_normals = normals[inner[::stride]] @ MODEL_TO_CAMERA.T
@@ -285,7 +338,7 @@ class _Verifier:
 
     def _target(self, u: int, v: int):
         """The scan around pixel (u, v): points and grid normals within TARGET_RADIUS_MM, thinned
-        to ~4000, built once per candidate for every yaw; None when too few."""
+        to ~TARGET_POINTS, built once per candidate for every yaw; None when too few."""
         from .fitting.surface import ScanSurface
 
         if (u, v) in self._targets:
@@ -303,7 +356,7 @@ class _Verifier:
         near = np.sum((points - tip) ** 2, axis=1) < TARGET_RADIUS_MM ** 2
         target = None
         if near.sum() >= MIN_VALID_PIXELS:
-            stride = max(1, int(np.ceil(near.sum() / 4000)))
+            stride = max(1, int(np.ceil(near.sum() / TARGET_POINTS)))
             target = (points[near][::stride], normals[near][::stride])
         self._targets[(u, v)] = (tip, target)
         return tip, target
@@ -332,7 +385,8 @@ class _Verifier:
         if target is None:
             return None
         points, normals = target
-        source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.vertices))
+        step = max(1, len(self.vertices) // ICP_FACE_POINTS)
+        source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.vertices[::step]))
         transform = np.eye(4)
         if start is None:
             rotation = rotation_matrix(0.0, yaw_deg, 0.0)

@@ -69,6 +69,22 @@ def packaged_model():
     return load_model("default")
 
 
+def test_coarse_surroundings_match_full_resolution(procedural_model, synthetic_scan, monkeypatch):
+    """A 640x480 frame's surroundings are smoothed on 3x3 cells: the nose candidates and their
+    prominence are those of the full-resolution filters (within 1 mm, 1 px)."""
+    import pointface.localise as localise_module
+
+    scan, _ = synthetic_scan
+    depth = clean(DepthMap(check_depth_map(scan), KINECT_V1))
+    labels, _ = segments(depth)
+    coarse = localise_module.nose_candidates(depth, labels, 5)
+    monkeypatch.setattr(localise_module, "COARSE_SIGMA_PX", 1e9)  # one cell per pixel
+    full = localise_module.nose_candidates(depth, labels, 5)
+    assert len(coarse) == len(full) >= 1
+    for (p, u, v), (q, uq, vq) in zip(coarse, full):
+        assert abs(p - q) < 1.0 and abs(u - uq) <= 1 and abs(v - vq) <= 1
+
+
 @pytest.mark.parametrize("frame", ["person01_07.png", "person03_24.png", "person05_33.png"])
 def test_real_kinect2_frame_is_fitted_near_its_labelled_nose(packaged_model, frame):
     """Real Kinect v2 crops (data/kinect2-faces) with hand-labelled noses: the default model
