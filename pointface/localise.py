@@ -72,6 +72,8 @@ class LocaliseOptions:
 
     max_candidates : nose-tip candidates verified, most prominent first
     yaw_starts_deg : start rotations tried for each candidate
+    profile_yaws_deg, profile_candidates : for faces turned further, this many candidates most
+        prominent along each of these turned axes, each tried with its own rotation
     inlier_mm : a visible model vertex within this of the scan's depth is an inlier
     free_space_mm : one more than this in front of the scan lies in space the sensor saw empty
         (real faces differ from the mean face by up to ~10 mm, an open mouth by more)
@@ -80,6 +82,8 @@ class LocaliseOptions:
 
     max_candidates: int = 10
     yaw_starts_deg: tuple = (0.0, -30.0, 30.0, -60.0, 60.0)
+    profile_yaws_deg: tuple = (-50.0, 50.0)
+    profile_candidates: int = 4
     inlier_mm: float = 6.0
     free_space_mm: float = 15.0
     min_inlier_share: float = 0.5
@@ -199,13 +203,19 @@ def segments(depth: DepthMap) -> tuple[np.ndarray, int]:
     return label(smooth)
 
 
-def nose_candidates(depth: DepthMap, labels: np.ndarray,
-                    max_candidates: int) -> list[tuple[float, int, int]]:
+def nose_candidates(depth: DepthMap, labels: np.ndarray, max_candidates: int,
+                    axis=None, frame_edges: bool = True) -> list[tuple[float, int, int]]:
     """(prominence mm, u, v) of the most prominent points of every head-sized segment, best
     first. Prominence: the segment's mean depth around the point (Gaussian, NOSE_CONTEXT_MM)
     minus the point's depth, less NOSE_NEARNESS per mm behind the nearest point close around
     (hair on a forehead tilted forward, a chin on a bowed head stand out too, but lie further
-    back than the nose or are wider)."""
+    back than the nose or are wider).
+
+    axis : measure depth along this unit camera-frame axis instead of the optical axis (see
+        `_depth_along`): a face turned by 45-60 degrees has its near cheek nearer the camera
+        than its nose, and its nose stands out only along its own axis.
+    frame_edges : no candidates within a sigma of the image's edges (beyond a frame's or a
+        user's crop's edge the scan is unknown; a face region's edges are our own cut)."""
     from scipy.ndimage import find_objects, maximum_filter
 
     fx = depth.intrinsics.fx
@@ -216,6 +226,8 @@ def nose_candidates(depth: DepthMap, labels: np.ndarray,
         mask = labels[box] == index
         d = np.where(mask, depth.depth_mm[box], 0.0)
         z = float(np.median(d[mask]))
+        if axis is not None:
+            d = np.where(mask, _depth_along(depth, box, axis), 0.0)
         px_per_mm = fx / z
         # A face is at least ~80 x 80 mm of one surface (less would be a hand, a lamp, a mug).
         rows, cols = np.nonzero(mask)
@@ -231,7 +243,7 @@ def nose_candidates(depth: DepthMap, labels: np.ndarray,
         # too, but the start rotations of other candidates reach it); nor is the frame's edge a
         # nose: what lies beyond it is unknown, not background.
         score[~mask | (support < 0.4)] = -np.inf
-        edge = int(np.ceil(sigma))
+        edge = int(np.ceil(sigma)) if frame_edges else 0
         rows0, cols0 = box[0].start, box[1].start
         h, w = depth.shape
         score[:max(edge - rows0, 0)] = -np.inf
@@ -244,6 +256,16 @@ def nose_candidates(depth: DepthMap, labels: np.ndarray,
             found.append((float(score[v, u]), int(u + cols0), int(v + rows0)))
     found.sort(reverse=True)
     return found[:max_candidates]
+
+
+def _depth_along(depth: DepthMap, box, axis) -> np.ndarray:
+    """Each pixel's distance (mm) along a unit axis in the camera frame: along the axis a turned
+    face looks down (the camera's depth axis turned with it, `Pose.rotation[:, 2]`), its nose
+    is the nearest point, as a frontal face's is in depth."""
+    k = depth.intrinsics
+    rows, cols = np.mgrid[box[0], box[1]]
+    z = depth.depth_mm[box]
+    return axis[0] * (cols - k.cx) * z / k.fx + axis[1] * (rows - k.cy) * z / k.fy + axis[2] * z
 
 
 COARSE_SIGMA_PX = 3.0  # surroundings are smoothed on cells of sigma / this many pixels (at least 1)
@@ -299,13 +321,15 @@ def _surroundings(d: np.ndarray, mask: np.ndarray, sigma_px: float,
     return total / np.maximum(weight, 1e-9), weight / (f * f), nearest
 
 
-def nose_near(face: DepthMap, point_mm: np.ndarray,
-              radius_mm: float = 15.0) -> tuple[float, tuple[int, int]] | None:
+def nose_near(face: DepthMap, point_mm: np.ndarray, radius_mm: float = 15.0,
+              axis=None) -> tuple[float, tuple[int, int]] | None:
     """The most prominent nose-tip candidate of the face region within radius_mm of a
-    camera-frame point: (prominence mm, (u, v) in original-scan pixels), or None."""
+    camera-frame point (prominence along `axis`, see `nose_candidates`): (prominence mm, (u, v)
+    in original-scan pixels), or None."""
     labels, _ = segments(face)
     best = None
-    for prominence, u, v in nose_candidates(face, labels, 5):
+    # Without the frame-edge rule: a turned face's nose lies on its region's edge.
+    for prominence, u, v in nose_candidates(face, labels, 5, axis, frame_edges=False):
         q = backproject(face.intrinsics, np.array([u]), np.array([v]),
                         np.array([face.depth_mm[v, u]]))[0]
         if np.linalg.norm(q - point_mm) <= radius_mm and (best is None or prominence > best[0]):
@@ -313,21 +337,24 @@ def nose_near(face: DepthMap, point_mm: np.ndarray,
     return best
 
 
-def nose_prominence(face: DepthMap, point_mm: np.ndarray, radius_mm: float = 15.0) -> float:
-    """The prominence (mm) of the face region's nose nearest a camera-frame point (0 if none
-    within radius_mm): is there a nose where a fit put one?"""
-    near = nose_near(face, point_mm, radius_mm)
+def nose_prominence(face: DepthMap, point_mm: np.ndarray, radius_mm: float = 15.0,
+                    axis=None) -> float:
+    """The prominence (mm, along `axis`) of the face region's nose nearest a camera-frame point
+    (0 if none within radius_mm): is there a nose where a fit put one?"""
+    near = nose_near(face, point_mm, radius_mm, axis)
     return 0.0 if near is None else near[0]
 
 
 class _Verifier:
-    """Aligns the mean face's inner crop at a candidate and scores it against the depth map."""
+    """Aligns the mean face's inner crop at a candidate and scores it against the depth map
+    (facing_only: align only the vertices that face the camera in the current pose)."""
 
-    def __init__(self, depth: DepthMap, model, options: LocaliseOptions):
+    def __init__(self, depth: DepthMap, model, options: LocaliseOptions, facing_only: bool = False):
         from .mesh import vertex_normals
 
         self.depth = depth
         self.options = options
+        self.facing_only = facing_only
         inner = np.flatnonzero(model.regions["inner_face"])
         stride = max(1, len(inner) // FACE_POINTS)
         normals = vertex_normals(model.mean, model.triangles)
@@ -386,7 +413,7 @@ class _Verifier:
             return None
         points, normals = target
         step = max(1, len(self.vertices) // ICP_FACE_POINTS)
-        source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.vertices[::step]))
+        face, face_normals = self.vertices[::step], self.vertex_normals[::step]
         transform = np.eye(4)
         if start is None:
             rotation = rotation_matrix(0.0, yaw_deg, 0.0)
@@ -404,6 +431,14 @@ class _Verifier:
                 keep = ~self._in_front(points, transform, occluder_mm)
             if keep.sum() < MIN_VALID_PIXELS:
                 break
+            source = face
+            if self.facing_only:  # a turned face's far side has no partner on the scan
+                facing = np.sum((face_normals @ transform[:3, :3].T)
+                                * (face @ transform[:3, :3].T + transform[:3, 3]), axis=1) < 0
+                if facing.sum() < 30:
+                    break
+                source = face[facing]
+            source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source))
             cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[keep]))
             cloud.normals = o3d.utility.Vector3dVector(normals[keep])
             result = registration.registration_icp(
@@ -455,26 +490,38 @@ class _Verifier:
 
 
 def localise(depth: DepthMap, model, options: LocaliseOptions = LocaliseOptions(),
-             max_faces: int = 3) -> Localisation:
+             max_faces: int = 3, profiles: bool = False) -> Localisation:
     """Find faces of `model`'s kind on a depth map (a whole frame, a crop, a band).
 
     Returns a Localisation; `.found` says whether a face was verified, `.reasons` why not,
     `.faces` the verified hypotheses with their face regions (cropped DepthMaps in the same
     camera), best first: a fitter tries them in turn and keeps the first that fits plausibly.
+    profiles : look for faces turned 45-60 degrees instead: candidates prominent along the
+        turned axes of `options.profile_yaws_deg`, each started at its own rotation. A second
+        pass for when no face of the first fits: on real frames (yaw to 35 deg) those
+        candidates outscored the frontal ones on a few frames and then fitted a face 80 mm off.
     """
     cleaned = clean(depth)
     labels, n_segments = segments(cleaned)
-    candidates = nose_candidates(cleaned, labels, options.max_candidates)
-    if not candidates:
+    # (prominence, u, v, start yaw): the most prominent points in depth with every start
+    # rotation or, for faces turned further, those most prominent along a turned axis with that
+    # rotation alone.
+    if profiles:
+        starts = [(*c, yaw) for yaw in options.profile_yaws_deg
+                  for c in nose_candidates(cleaned, labels, options.profile_candidates,
+                                           rotation_matrix(0.0, yaw, 0.0)[:, 2])]
+    else:
+        starts = [(*c, yaw) for c in nose_candidates(cleaned, labels, options.max_candidates)
+                  for yaw in options.yaw_starts_deg]
+    if not starts:
         return Localisation((), (), ("no surface of a head's size stands out like a nose",),
                             0, n_segments)
-    verifier = _Verifier(cleaned, model, options)
+    verifier = _Verifier(cleaned, model, options, facing_only=profiles)
     coarse = []
-    for prominence, u, v in candidates:
-        for yaw in options.yaw_starts_deg:
-            h = verifier.hypothesis(u, v, yaw, prominence, stages=ICP_STAGES[:1])
-            if h is not None:
-                coarse.append((h, prominence, u, v))
+    for prominence, u, v, yaw in starts:
+        h = verifier.hypothesis(u, v, yaw, prominence, stages=ICP_STAGES[:1])
+        if h is not None:
+            coarse.append((h, prominence, u, v))
     coarse.sort(key=lambda c: c[0].score, reverse=True)
     # Only the best coarse alignments are refined (the rest keep their coarse pose and score,
     # ranked after them): the fine stage on every one cost a third of the localisation.
@@ -497,7 +544,8 @@ def localise(depth: DepthMap, model, options: LocaliseOptions = LocaliseOptions(
     if not faces:
         reasons = (("no candidate had enough depth around it for a face",) if not hypotheses
                    else _doubts(hypotheses[0], options) or ("too few pixels around the nose tip for a face",))
-    return Localisation(tuple(hypotheses), tuple(faces), reasons, len(candidates), n_segments)
+    return Localisation(tuple(hypotheses), tuple(faces), reasons,
+                        len({(u, v) for _, u, v, _ in starts}), n_segments)
 
 
 def _doubts(h: Hypothesis, options: LocaliseOptions) -> tuple:

@@ -175,3 +175,26 @@ def test_expression_is_fitted_by_default_where_the_model_has_it(packaged_model):
     result = fit(DepthMap(check_depth_map(scan), KINECT_V1), packaged_model)
     assert result.ok and len(result.expression_coefficients) == 3
     assert result.expression_coefficients[0] > 0.3
+
+
+@pytest.mark.parametrize("seed, yaw_deg", [(0, -56.0), (0, 50.0)])
+def test_face_turned_50_to_60_degrees_is_fitted_by_the_profile_pass(packaged_model, seed, yaw_deg):
+    """Turned this far, the near cheek is nearer the camera than the nose: the frontal
+    candidates miss it, the candidates prominent along a turned axis find it (on 11 of 16 such
+    clean scans; the hard-simulation benchmark has the harder ones)."""
+    from pointface.localise import LocaliseOptions
+    from pointface.pose import Pose
+    from pointface.synth import random_pose, synthesize
+
+    rng = np.random.default_rng(seed)
+    alpha = np.clip(rng.standard_normal(packaged_model.n_components), -2, 2)
+    base = random_pose(packaged_model, packaged_model.instance(alpha), KINECT_V1, rng)
+    scan, _ = synthesize(packaged_model, rng=rng, coefficients=alpha,
+                         pose=Pose((0.0, yaw_deg, 0.0), base.translation_mm, 1.0))
+    depth = DepthMap(check_depth_map(scan), KINECT_V1)
+    result = fit(depth, packaged_model, FitOptions(components=20))
+    assert result.ok, result.reasons
+    assert abs(result.pose.rotation_deg[1] - yaw_deg) < 6.0
+    frontal_only = fit(depth, packaged_model, FitOptions(components=20),
+                       localise_options=LocaliseOptions(profile_yaws_deg=()))
+    assert not frontal_only.ok

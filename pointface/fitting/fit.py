@@ -14,7 +14,7 @@ from ..models.base import NOSE_ANCHOR
 from ..pose import Pose
 from .icp import coarse_align
 from .problem import FitProblem
-from .quality import STATUS_IMPLAUSIBLE, STATUS_NO_FACE, assess
+from .quality import PROFILE_YAW_DEG, STATUS_IMPLAUSIBLE, STATUS_NO_FACE, assess
 from .result import METHODS, FitOptions, FitResult
 
 RETRY_SCORE_MARGIN = 0.1  # later hypotheses are fitted only this close to the best one's score
@@ -61,17 +61,51 @@ def fit_scan(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOp
     import open3d  # noqa: F401  (imported before the clock starts: fit_s is the fit alone)
 
     start = time.perf_counter()
-    found = localise(depth, model, localise_options)
-    located_s = time.perf_counter() - start
-    common = dict(method=options.method, model_name=model.name, model_path=model.source,
-                  model_fingerprint=model.fingerprint, scan=depth.source,
-                  camera=depth.intrinsics.to_dict(), localisation=found.to_dict())
-    if not found.found:  # no pose either: the best unverified guess stays in `localisation`
+    attempts, frontal = [], None
+    # Faces turned 45-60 degrees are looked for only when no frontal hypothesis fits (see
+    # `localise`'s `profiles`), and only the best of them is fitted (on the hard simulation
+    # the second and third never fitted, at 0.06 s each).
+    for profiles in (False, True)[:2 if localise_options.profile_yaws_deg else 1]:
+        found = localise(depth, model, localise_options, max_faces=1 if profiles else 3,
+                         profiles=profiles)
+        frontal = frontal or found
+        located_s = time.perf_counter() - start
+        common = dict(method=options.method, model_name=model.name, model_path=model.source,
+                      model_fingerprint=model.fingerprint, scan=depth.source,
+                      camera=depth.intrinsics.to_dict(), localisation=found.to_dict())
+        fitted = _fit_faces(found, model, options, range_mm, progress, common, start, located_s)
+        if profiles:  # what this pass finds turned less was the frontal pass's to find
+            fitted = [(_turned_or_refused(r), f) for r, f in fitted]
+        attempts += fitted
+        if any(r.ok for r, _ in attempts):
+            break
+    if not attempts:  # no pose either: the best unverified guess stays in `localisation`
         return FitResult(shape_coefficients=(), expression_coefficients=(), pose=Pose(), metrics={},
                          initial_metrics={}, timings={"fit_s": located_s, "localise_s": located_s},
-                         status=STATUS_NO_FACE, reasons=found.reasons, **common), None
-    # The verified faces in turn, best first: a hand or a chair back can outscore a face in
-    # the quick alignment, the full fit's checks cannot be fooled as easily.
+                         status=STATUS_NO_FACE, reasons=frontal.reasons,
+                         **{**common, "localisation": frontal.to_dict()}), None
+    result, face = next(((r, f) for r, f in attempts if r.ok), attempts[0])
+    if len(attempts) > 1:
+        result = replace(result, convergence={**result.convergence, "face_hypotheses_fitted": len(attempts)},
+                         timings={**result.timings, "fit_s": time.perf_counter() - start})
+    return result, face
+
+
+def _turned_or_refused(result: FitResult) -> FitResult:
+    """A fit of the profile pass (`localise(profiles=True)`) that ends up turned less than
+    PROFILE_YAW_DEG is refused: the frontal pass looked there and found no face, and on real
+    frames such fits were 80 mm off."""
+    if not result.ok or abs(result.pose.rotation_deg[1]) >= PROFILE_YAW_DEG:
+        return result
+    return replace(result, status=STATUS_IMPLAUSIBLE, reasons=(
+        f"a face turned {abs(result.pose.rotation_deg[1]):.0f} deg found only by the profile "
+        f"search (it looks for faces turned >= {PROFILE_YAW_DEG:g} deg)",))
+
+
+def _fit_faces(found, model, options, range_mm, progress, common, start, located_s) -> list:
+    """Fit the verified faces of one localisation in turn, best first, until one is ok: a hand
+    or a chair back can outscore a face in the quick alignment, the full fit's checks cannot be
+    fooled as easily. Returns [(FitResult, face region)]."""
     attempts = []
     for i, (hypothesis, face) in enumerate(found.faces):
         if hypothesis.score < found.faces[0][0].score - RETRY_SCORE_MARGIN:
@@ -93,11 +127,7 @@ def fit_scan(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOp
         attempts.append((result, face))
         if result.ok:
             break
-    result, face = next(((r, f) for r, f in attempts if r.ok), attempts[0])
-    if len(attempts) > 1:
-        result = replace(result, convergence={**result.convergence, "face_hypotheses_fitted": len(attempts)},
-                         timings={**result.timings, "fit_s": time.perf_counter() - start})
-    return result, face
+    return attempts
 
 
 def _fit_face(face, model, options, pose_start, range_mm, progress, common, start, located_s,

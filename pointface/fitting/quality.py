@@ -56,6 +56,7 @@ class QualityLimits:
     max_abs_coefficient: float = 10.0  # real faces beyond a 20-identity ICT subset reach 6-9 (kinect2-faces)
 
 
+PROFILE_YAW_DEG = 40.0  # the nose check measures along the face's own axis from here on
 REFERENCE_DEPTH_MM = 900.0  # the limits above hold as they are up to here (the real frames' range)
 
 
@@ -168,7 +169,12 @@ def assess(problem, pose: Pose, alpha, beta, icp_fitness: float, metrics: dict,
     model = problem.model
     nose = pose.apply(model.instance(alpha, beta if len(beta) else None,
                                      vertices=[model.nose_anchor]))[0]
-    checks["nose_prominence_mm"] = nose_prominence(problem.scan, nose)
+    # Measured in depth; for a face turned further than PROFILE_YAW_DEG along its own axis (its
+    # near cheek is nearer the camera than its nose). Along the face's axis at every yaw, or the
+    # better of the two, two real fits 80-140 mm off passed (kinect2-faces, yaw 27-34 deg).
+    turned = abs(ry) >= PROFILE_YAW_DEG
+    checks["nose_prominence_mm"] = nose_prominence(problem.scan, nose,
+                                                   axis=pose.rotation[:, 2] if turned else None)
     if checks["nose_prominence_mm"] < limits.min_nose_prominence_mm:
         reasons.append(f"no nose in the scan where the fit put one (prominence "
                        f"{checks['nose_prominence_mm']:.0f} mm within 15 mm, a nose >= "
