@@ -47,9 +47,12 @@ NEARNESS_WINDOW_MM = 60.0    # nearness is judged against the nearest point this
 NOSE_NEARNESS = 0.5          # prominence traded per mm behind that nearest point
 MIN_PROMINENCE_MM = 1.5
 TARGET_RADIUS_MM = 140.0    # scan kept around a candidate for its alignment
-TARGET_POINTS = 2000        # and thinned to about this many points
+TARGET_POINTS = 4000        # and thinned to about this many points
 FACE_POINTS = 400           # vertices of the mean face's inner crop that score an alignment,
-ICP_FACE_POINTS = 200       # and that are aligned (on real frames as good as 400, at 3/4 the time)
+ICP_FACE_POINTS = 400       # and that are aligned
+# 200 face points against 2000 scan points localised as many real frames at 3/4 of the time,
+# but the fits that started there were worse: synthetic people in hard scenes were recognised
+# 92.8 % right instead of 97.8 % (benchmarks/recognition.py), so the alignment keeps them all.
 # (max correspondence distance mm, iterations, occluder margin mm or None): the coarse stage runs
 # for every hypothesis, the fine one only for the REFINED best after it (most are far off).
 ICP_STAGES = ((25.0, 15, None), (10.0, 10, 8.0))

@@ -76,6 +76,8 @@ def fit_scan(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOp
         fitted = _fit_faces(found, model, options, range_mm, progress, common, start, located_s)
         if profiles:  # what this pass finds turned less was the frontal pass's to find
             fitted = [(_turned_or_refused(r), f) for r, f in fitted]
+            # A second chance only: when it fails too, the frontal pass's verdict stands.
+            fitted = [(r, f) for r, f in fitted if r.ok]
         attempts += fitted
         if any(r.ok for r, _ in attempts):
             break

@@ -39,13 +39,12 @@ class QualityLimits:
     # shares 0.65-0.74, face/smooth 0.58-1.02, robust residuals 2.2-2.5 mm; the 104 others
     # 0.53-0.99 (median 0.85), 0.22-0.72 (median 0.34), 1.1-2.6 mm (median 1.6). These limits
     # pass every fit within 10 mm of the labelled nose and none beyond 20 mm (face/smooth alone
-    # rejects the three). Session 6, all 324 frames with 10 localiser candidates: three fits
-    # 1-7 mm from the labelled nose failed only by robust residuals of 2.6-2.9 mm, while the
-    # fits far off that reach 2.5-3.0 mm also fail face/smooth or the nose check, so the limit
-    # is 3.0 mm (real faces beyond a 20-mode model's span leave larger residuals).
+    # rejects the three). Session 6 tried 3.0 mm: three real fits 1-7 mm from the labelled
+    # nose failed on 2.6-2.9 mm alone, but with the full ICT model a fit 92 mm off then passed
+    # at 2.83 mm (face/smooth 0.51): the limit stays.
     min_inlier_share: float = 0.6
     min_partner_share: float = 0.3
-    max_robust_residual_mm: float = 3.0
+    max_robust_residual_mm: float = 2.5
     max_face_to_smooth: float = 0.55
     min_icp_fitness: float = 0.4
     min_coverage: float = 0.5
