@@ -48,8 +48,7 @@ NOSE_NEARNESS = 0.5          # prominence traded per mm behind that nearest poin
 MIN_PROMINENCE_MM = 1.5
 TARGET_RADIUS_MM = 140.0    # scan kept around a candidate for its alignment
 TARGET_POINTS = 4000        # and thinned to about this many points
-FACE_POINTS = 400           # vertices of the mean face's inner crop that score an alignment,
-ICP_FACE_POINTS = 400       # and that are aligned
+FACE_POINTS = 400           # vertices of the mean face's inner crop that are aligned and scored
 # 200 face points against 2000 scan points localised as many real frames at 3/4 of the time,
 # but the fits that started there were worse: synthetic people in hard scenes were recognised
 # 92.8 % right instead of 97.8 % (benchmarks/recognition.py), so the alignment keeps them all.
@@ -415,8 +414,6 @@ class _Verifier:
         if target is None:
             return None
         points, normals = target
-        step = max(1, len(self.vertices) // ICP_FACE_POINTS)
-        face, face_normals = self.vertices[::step], self.vertex_normals[::step]
         transform = np.eye(4)
         if start is None:
             rotation = rotation_matrix(0.0, yaw_deg, 0.0)
@@ -434,13 +431,13 @@ class _Verifier:
                 keep = ~self._in_front(points, transform, occluder_mm)
             if keep.sum() < MIN_VALID_PIXELS:
                 break
-            source = face
+            source = self.vertices
             if self.facing_only:  # a turned face's far side has no partner on the scan
-                facing = np.sum((face_normals @ transform[:3, :3].T)
-                                * (face @ transform[:3, :3].T + transform[:3, 3]), axis=1) < 0
+                facing = np.sum((self.vertex_normals @ transform[:3, :3].T)
+                                * (source @ transform[:3, :3].T + transform[:3, 3]), axis=1) < 0
                 if facing.sum() < 30:
                     break
-                source = face[facing]
+                source = source[facing]
             source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source))
             cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[keep]))
             cloud.normals = o3d.utility.Vector3dVector(normals[keep])

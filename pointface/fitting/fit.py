@@ -68,16 +68,18 @@ def fit_scan(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOp
     for profiles in (False, True)[:2 if localise_options.profile_yaws_deg else 1]:
         found = localise(depth, model, localise_options, max_faces=1 if profiles else 3,
                          profiles=profiles)
-        frontal = frontal or found
+        frontal = frontal if frontal is not None else found
         located_s = time.perf_counter() - start
         common = dict(method=options.method, model_name=model.name, model_path=model.source,
                       model_fingerprint=model.fingerprint, scan=depth.source,
                       camera=depth.intrinsics.to_dict(), localisation=found.to_dict())
         fitted = _fit_faces(found, model, options, range_mm, progress, common, start, located_s)
-        if profiles:  # what this pass finds turned less was the frontal pass's to find
-            fitted = [(_turned_or_refused(r), f) for r, f in fitted]
-            # A second chance only: when it fails too, the frontal pass's verdict stands.
-            fitted = [(r, f) for r, f in fitted if r.ok]
+        if profiles:
+            # A second chance only: when it fails too, the frontal pass's verdict stands. A face
+            # it finds turned less than PROFILE_YAW_DEG was the frontal pass's to find, which
+            # found none there (on real frames such fits were 80 mm off).
+            fitted = [(r, f) for r, f in fitted
+                      if r.ok and abs(r.pose.rotation_deg[1]) >= PROFILE_YAW_DEG]
         attempts += fitted
         if any(r.ok for r, _ in attempts):
             break
@@ -91,17 +93,6 @@ def fit_scan(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOp
         result = replace(result, convergence={**result.convergence, "face_hypotheses_fitted": len(attempts)},
                          timings={**result.timings, "fit_s": time.perf_counter() - start})
     return result, face
-
-
-def _turned_or_refused(result: FitResult) -> FitResult:
-    """A fit of the profile pass (`localise(profiles=True)`) that ends up turned less than
-    PROFILE_YAW_DEG is refused: the frontal pass looked there and found no face, and on real
-    frames such fits were 80 mm off."""
-    if not result.ok or abs(result.pose.rotation_deg[1]) >= PROFILE_YAW_DEG:
-        return result
-    return replace(result, status=STATUS_IMPLAUSIBLE, reasons=(
-        f"a face turned {abs(result.pose.rotation_deg[1]):.0f} deg found only by the profile "
-        f"search (it looks for faces turned >= {PROFILE_YAW_DEG:g} deg)",))
 
 
 def _fit_faces(found, model, options, range_mm, progress, common, start, located_s) -> list:
