@@ -79,7 +79,7 @@ def fused(fits, lengths=(1, 3, 6), enrolled=5):
 
     fits = fits.reset_index(drop=True)
     ok = (fits.status == "ok").to_numpy()
-    X, w = coefficient_matrix(fits), fits.quality.to_numpy(float)
+    X, w = coefficient_matrix(fits, "s"), fits.quality.to_numpy(float)
     rank = fits[ok].groupby("person").cumcount().reindex(fits.index).to_numpy()
     enrol = ok & (rank < enrolled)
     index = fits.groupby("person").cumcount().to_numpy()
@@ -109,23 +109,26 @@ def fused(fits, lengths=(1, 3, 6), enrolled=5):
     return pd.DataFrame(rows)
 
 
-def latency(people=1000, scans=7, k=20):
+def latency(people=1000, scans=7, k=104):
     """Per classifier: train + calibrate once (s), and identify one probe (ms, median of 20):
-    open the gallery read-only, load its cached identifier, score, gate."""
+    open the gallery read-only, load its cached identifier, score, gate. Identity surfaces of
+    k cells (the default model's 104)."""
     rng = np.random.default_rng(0)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "g.sqlite"
         g = Gallery(path)
         settings = {"model_path": "default", "model_fingerprint": "bench", "method": "gauss-newton",
-                    "components": k, "band": "auto"}
+                    "components": 20, "band": "auto", "identity": "surface"}
         centres = rng.standard_normal((people, k))
         checks = {"inlier_share": 0.9, "robust_residual_mm": 1.0}
         for p in range(people):
             fits = [(f"{p}-{s}.png", f"{p}-{s}",
-                     FitResult(tuple(centres[p] + 0.3 * rng.standard_normal(k)), (), Pose(),
+                     FitResult(tuple(np.zeros(20)), (), Pose(),
                                {"rmse_mm": 1.0}, {}, "gauss-newton", "m", "default", "bench",
-                               {"fit_s": 0.0}, checks=checks)) for s in range(scans)]
+                               {"fit_s": 0.0}, checks=checks,
+                               identity_surface=tuple(centres[p] + 0.3 * rng.standard_normal(k))))
+                    for s in range(scans)]
             g.enrol(f"person{p:04d}", fits, settings)
         probe = centres[123] + 0.3 * rng.standard_normal(k)
         for name in CLASSIFIERS:
@@ -165,9 +168,14 @@ def main():
         recognition_figure(scores, "whitened", ROOT / "benchmarks" / "recognition.png")
         ok = fits.status == "ok"
         single = one_person_enrolled(fits)
+        coefficients, _ = open_set_protocol(fits, identity="coefficients")
         lines += [f"### Real people: `kinect2-faces`, 6 people x 54 Kinect v2 frames ({int(ok.sum())} "
                   f"fitted, {int((~ok).sum())} refused and never enrolled or identified)", "",
+                  "Identity surface (the default; `fitting/identity_surface.py`):", "",
                   markdown_table(shown(summary)), "",
+                  "The same fits compared by their 20 shape coefficients (the thesis's identity; "
+                  "`--identity coefficients`):", "",
+                  markdown_table(shown(coefficients)), "",
                   f"One person enrolled (each of the 30 ordered pairs of people, whitened): "
                   f"{100 * single.strangers_rejected:.1f} % of the stranger's frames rejected, "
                   f"{100 * single.false_rejection:.1f} % of the person's own frames rejected.", "",
@@ -187,12 +195,19 @@ def main():
              "best case", 20, False)):
         fits = fit_people(default, 9, 12, FitOptions(components=components), seed=1, hard=hard)
         summary, _ = open_set_protocol(fits)
+        coefficients, _ = open_set_protocol(fits, classifiers=["whitened"], identity="coefficients")
+        c = coefficients.iloc[0]
         ok = int((fits.status == "ok").sum())
         lines += [f"### Synthetic: 9 people of the default model {label}; 12 Kinect v1 scans "
-                  f"each, {ok} fitted", "", markdown_table(shown(summary)), ""]
-        print("\n".join(lines[-4:]), flush=True)
+                  f"each, {ok} fitted", "", markdown_table(shown(summary)), "",
+                  f"By the shape coefficients instead (whitened): rank-1 {100 * c.rank1:.1f} %, "
+                  f"false rejection {100 * c.false_rejection:.1f} %, strangers rejected "
+                  f"{100 * c.strangers_rejected:.1f} %, DIR at FPIR 5 % "
+                  f"{100 * c['dir_at_fpir_0.05']:.1f} %.", ""]
+        print("\n".join(lines[-6:]), flush=True)
     if not args.skip_latency:
-        lines += ["### Identification latency: 1000 enrolled people x 7 fits, 20 coefficients", "",
+        lines += ["### Identification latency: 1000 enrolled people x 7 fits, identity surfaces of "
+                  "104 cells", "",
                   "Fit excluded. Training and calibration happen once, after each enrolment; the "
                   "trained identifier is cached in the gallery as arrays (no pickle).", "",
                   markdown_table(latency()), ""]

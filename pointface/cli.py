@@ -552,7 +552,7 @@ def _open_gallery(db_path, create=False, readonly=True):
 
 
 def _acquisition(model_path, intrinsics, method, components, near, far, band, roi, median,
-                 depth_scale, seed):
+                 depth_scale, seed, identity=None):
     """The fitting options of enrol/identify; None leaves the gallery's own setting in force."""
     from .depth import THESIS_BAND_MM
     from .recognition.workflow import Acquisition
@@ -562,7 +562,7 @@ def _acquisition(model_path, intrinsics, method, components, near, far, band, ro
         far = THESIS_BAND_MM[1] if far is None else far
     return Acquisition(model_path=model_path, method=method, components=components, near_mm=near,
                        far_mm=far, roi=_parse_roi(roi), median_px=median, intrinsics=intrinsics,
-                       depth_scale=depth_scale, seed=seed)
+                       depth_scale=depth_scale, seed=seed, identity=identity)
 
 
 @cli.command(context_settings=CONTEXT)
@@ -571,19 +571,24 @@ def _acquisition(model_path, intrinsics, method, components, near, far, band, ro
 @_db_option
 @_model_option
 @_fit_options
+@click.option("--identity", type=click.Choice(["surface", "coefficients"]), default=None,
+              help="What recognition compares: surface (default for a new gallery: the measured "
+                   "face above the mouth, heights over the mean face in 10 mm cells) or "
+                   "coefficients (the fitted shape coefficients, as in the thesis). Fixed by the "
+                   "first enrolment.")
 @click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,
               help="Fit scans in this many parallel processes.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 def enrol(person, scans, db_path, model_path, intrinsics, method, components, near, far, band,
-          roi, median, depth_scale, seed, workers, quiet):
+          roi, median, depth_scale, seed, identity, workers, quiet):
     """Fit each scan and store the fits under PERSON in the gallery.
 
     Enrolment is all or nothing for the scans that fit: a scan that cannot be read is skipped,
     a scan without a plausible face is refused (both named on stderr), the others are stored
     in one transaction. Nothing stored: exit 2 (unreadable) or 3 (no face). Enrolling the same
     file twice for a person changes nothing and says so. The first enrolment fixes the
-    gallery's model, method, components, band and intrinsics option; later calls use them, and
-    other values are refused (fits made otherwise would not compare).
+    gallery's model, method, components, band, intrinsics option and identity; later calls use
+    them, and other values are refused (fits made otherwise would not compare).
 
     \b
     Examples:
@@ -606,7 +611,7 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
     try:
         report = enrol_files(gallery, person, scans,
                              _acquisition(model_path, intrinsics, method, components, near, far, band,
-                                          roi, median, depth_scale, seed),
+                                          roi, median, depth_scale, seed, identity),
                              workers=workers, on_done=(lambda _: bar.update(1)) if bar else None)
     finally:
         if bar:
@@ -655,8 +660,9 @@ def identify(probes, db_path, model_path, intrinsics, method, components, near, 
              median, depth_scale, seed, classifier, threshold, fuse, json_path, workers, quiet):
     """Identify each probe scan as an enrolled person, or as unknown.
 
-    Each probe is fitted with the gallery's settings; its identity coefficients (never the pose
-    or the expression) are classified, and the best match is accepted only when the probe lies
+    Each probe is fitted with the gallery's settings; its identity (the gallery's: the
+    identity surface of the face above the mouth, or the shape coefficients; never the pose or
+    the expression) is classified, and the best match is accepted only when the probe lies
     within the calibrated distance of that person's enrolled fits (open set: a stranger is
     answered "unknown"). One line per probe: the person (or unknown), the distance and its
     limit, the runner-up. A probe without a plausible face answers "no face", never a person;
@@ -821,12 +827,16 @@ def gallery_export(output, db_path):
               help="Write PREFIX_summary.csv and PREFIX_scores.csv.")
 @click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Write the DET curves and a confusion matrix as a PNG.")
+@click.option("--identity", type=click.Choice(["surface", "coefficients"]), default="surface",
+              show_default=True,
+              help="What is compared: the identity surface (the measured face above the mouth) "
+                   "or the fitted shape coefficients (the thesis's).")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 @click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,
               help="Fit FOLDER's scans in this many parallel processes.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, components, intrinsics,
-             seed, fits_path, csv_prefix, plot, as_json, workers, quiet):
+             seed, fits_path, csv_prefix, identity, plot, as_json, workers, quiet):
     """Run the thesis's recognition protocol on real or synthetic people.
 
     FOLDER holds one sub-folder per person with that person's scans in order
@@ -872,7 +882,7 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
         finally:
             if bar:
                 bar.close()
-    summary, scores = open_set_protocol(fits, enrolled=enrolled)
+    summary, scores = open_set_protocol(fits, enrolled=enrolled, identity=identity)
     if summary.empty:
         raise PointfaceError("no person has a well-fitted frame to enrol; nothing to evaluate")
     if as_json:

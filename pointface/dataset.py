@@ -2,7 +2,7 @@
 
 A fit table (pandas DataFrame; CSV or Parquet on disk) holds per scan: the file, the person, the status and
 reasons, the quality weight, the identity coefficients a1..aN, the expression coefficients
-e1..eM, the pose, the main checks and timings. It is plain data: reading one back executes
+e1..eM, the identity surface s1..sC (mm; fitting/identity_surface.py), the pose, the main checks and timings. It is plain data: reading one back executes
 nothing, and recognition can be re-run on it without fitting again.
 """
 from __future__ import annotations
@@ -61,6 +61,7 @@ def fit_row(result, *, person: str | None = None, error: str | None = None, scan
     if result.ok:
         row.update({f"a{i + 1}": float(a) for i, a in enumerate(result.shape_coefficients)})
         row.update({f"e{i + 1}": float(e) for i, e in enumerate(result.expression_coefficients)})
+        row.update({f"s{i + 1}": float(h) for i, h in enumerate(result.identity_surface)})
         row.update({f"rotation_{a}_deg": float(v) for a, v in zip("xyz", result.pose.rotation_deg)})
         row.update({f"translation_{a}_mm": float(v) for a, v in zip("xyz", result.pose.translation_mm)})
         row["scale"] = float(result.pose.scale)
@@ -90,7 +91,7 @@ def to_frame(results, people=None):
 
 
 def coefficient_matrix(table, prefix: str = "a") -> np.ndarray:
-    """The (n, k) block of columns a1..ak (or e1..ek) of a fit table."""
+    """The (n, k) block of columns a1..ak (or e1..ek, s1..sk) of a fit table."""
     columns = sorted((c for c in table.columns if c.startswith(prefix) and c[len(prefix):].isdigit()),
                      key=lambda c: int(c[len(prefix):]))
     return table[columns].to_numpy(float)

@@ -89,10 +89,11 @@ FPIRS = (0.01, 0.05, 0.1)
 
 
 def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: float = 0.05,
-                      quality_weights: bool = True):
+                      quality_weights: bool = True, identity: str = "surface"):
     """The thesis's protocol with every person in turn as the stranger.
 
-    `fits` is a fit table (dataset.py: person, status, quality, a1..aN in frame order). For each
+    `fits` is a fit table (dataset.py: person, status, quality, and s1..sC or a1..aN in frame
+    order); `identity` says which of them is compared (recognition/identity.py). For each
     fold one person is held out; the first `enrolled` well-fitted frames of every other person are
     enrolled, their remaining frames are probes, and all the held-out person's frames are
     strangers who should be rejected. Frames whose fit failed are never enrolled; as probes they
@@ -107,13 +108,21 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
     import pandas as pd
 
     from .dataset import coefficient_matrix
+    from .errors import InputError
     from .recognition import CLASSIFIERS
+    from .recognition.identity import TABLE_PREFIX
     from .recognition.openset import Identifier
 
     names = classifiers or list(CLASSIFIERS)
     fits = fits.reset_index(drop=True)
     ok = (fits.status == "ok").to_numpy()
-    X = coefficient_matrix(fits)
+    if identity not in TABLE_PREFIX:
+        raise ValueError(f"identity must be one of {', '.join(TABLE_PREFIX)}, got {identity!r}")
+    X = coefficient_matrix(fits, TABLE_PREFIX[identity])
+    if ok.any() and (X.shape[1] == 0 or not np.isfinite(X[ok]).all()):
+        raise InputError(f"the fit table has no identity {identity} for every fitted scan (a "
+                         f"table written before pointface fitted it?): fit the scans again, or "
+                         f"compare the coefficients")
     weights = fits.quality.to_numpy(float) if quality_weights else np.ones(len(fits))
     ok_rank = fits[ok].groupby("person").cumcount().reindex(fits.index)  # frames are in order
     enrol_mask = ok & (ok_rank.to_numpy() < enrolled)

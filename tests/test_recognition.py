@@ -278,7 +278,8 @@ def test_protocol_on_separable_people():
                          "status": "ok", "quality": 1.0,
                          **{f"a{i + 1}": X[:, i] for i in range(X.shape[1])}})
     fits.loc[3, "status"] = "no-face"
-    summary, scores = open_set_protocol(fits, classifiers=["min-distance", "whitened", "svm-linear"])
+    summary, scores = open_set_protocol(fits, classifiers=["min-distance", "whitened", "svm-linear"],
+                                        identity="coefficients")
     summary = summary.set_index("classifier")
     assert (summary.rank1 == 1.0).all() and (summary.folds == 5).all()
     assert (summary.strangers_rejected == 1.0).all()

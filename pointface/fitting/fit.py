@@ -14,7 +14,7 @@ from ..models.base import NOSE_ANCHOR
 from ..pose import Pose
 from .icp import coarse_align
 from .problem import FitProblem
-from .quality import PROFILE_YAW_DEG, STATUS_IMPLAUSIBLE, STATUS_NO_FACE, assess
+from .quality import PROFILE_YAW_DEG, STATUS_IMPLAUSIBLE, STATUS_NO_FACE, STATUS_OK, assess
 from .result import METHODS, FitOptions, FitResult
 
 RETRY_SCORE_MARGIN = 0.1  # later hypotheses are fitted only this close to the best one's score
@@ -156,6 +156,11 @@ def _fit_face(face, model, options, pose_start, range_mm, progress, common, star
                          reasons=("the fit produced NaN or infinite values",), **common)
     metrics = problem.metrics(pose, alpha, beta)
     status, reasons, checks = assess(problem, pose, alpha, beta, icp_info["icp_fitness"], metrics)
+    surface = ()
+    if status == STATUS_OK:  # what recognition compares (identity_surface.py); only of a face
+        from .identity_surface import identity_surface
+
+        surface = tuple(float(h) for h in identity_surface(face, model, pose, alpha, beta))
     if nose_cue:
         checks["nose_cue_distance_mm"] = metrics.pop("landmark_error_mm", None)
         initial.pop("landmark_error_mm", None)
@@ -164,7 +169,8 @@ def _fit_face(face, model, options, pose_start, range_mm, progress, common, star
         expression_coefficients=tuple(float(b) for b in beta),
         pose=pose, metrics=metrics, initial_metrics=initial,
         timings={"fit_s": time.perf_counter() - start, "localise_s": located_s},
-        convergence=convergence, status=status, reasons=reasons, checks=checks, **common)
+        convergence=convergence, status=status, reasons=reasons, checks=checks,
+        identity_surface=surface, **common)
 
 
 def fitted_mesh(result: FitResult, model: MorphableModel) -> tuple[np.ndarray, np.ndarray]:

@@ -57,7 +57,9 @@ class FitOptions:
 @dataclass(frozen=True)
 class FitResult:
     """A fitted model instance: identity (shape) and expression coefficients in sigmas, the pose,
-    the thesis's error metrics on the scan, and how long it took."""
+    the thesis's error metrics on the scan, and how long it took. `identity_surface` (mm, one
+    height per cell of the face above the mouth; see identity_surface.py) is what recognition
+    compares; it is empty unless the fit is ok."""
 
     shape_coefficients: tuple
     expression_coefficients: tuple
@@ -76,6 +78,7 @@ class FitResult:
     checks: dict = field(default_factory=dict)
     localisation: dict = field(default_factory=dict)
     camera: dict = field(default_factory=dict)
+    identity_surface: tuple = ()
 
     @property
     def ok(self) -> bool:
@@ -110,6 +113,7 @@ class FitResult:
             "checks": self.checks,
             "localisation": self.localisation,
             "camera": self.camera,
+            "identity_surface_mm": list(self.identity_surface),
         })
 
     def to_open3d(self, model):
@@ -129,7 +133,8 @@ class FitResult:
                    d["method"], d["model"].get("name", ""), d["model"]["path"],
                    d["model"]["fingerprint"], d["timings"], d.get("convergence", {}),
                    d.get("scan", ""), d.get("status", "ok"), tuple(d.get("reasons", ())),
-                   d.get("checks", {}), d.get("localisation", {}), d.get("camera", {}))
+                   d.get("checks", {}), d.get("localisation", {}), d.get("camera", {}),
+                   tuple(d.get("identity_surface_mm") or ()))
 
 
 def describe_failure(result: FitResult) -> str:

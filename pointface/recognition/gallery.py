@@ -30,7 +30,7 @@ import numpy as np
 from ..errors import GalleryError
 
 APPLICATION_ID = 0x50744663  # "PtFc"
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3  # 3: scans hold the identity surface (older galleries gain the column)
 IDENTIFIER_FORMAT = 1  # bump when the stored identifier's layout changes: old caches retrain
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -44,13 +44,20 @@ CREATE TABLE IF NOT EXISTS scans (
     method TEXT NOT NULL, model_fingerprint TEXT NOT NULL, fitted_at TEXT NOT NULL,
     expression TEXT NOT NULL DEFAULT '[]', quality REAL NOT NULL DEFAULT 1.0,
     camera_source TEXT NOT NULL DEFAULT '',
+    surface TEXT NOT NULL DEFAULT '[]',
     UNIQUE (person_id, sha256));
 CREATE TABLE IF NOT EXISTS identifiers (
     name TEXT PRIMARY KEY, key TEXT NOT NULL, params TEXT NOT NULL, arrays BLOB NOT NULL);
 """
 # The settings a gallery records at its first enrolment and checks every later fit against.
 SETTING_KEYS = ("model_path", "model_fingerprint", "method", "components", "band", "intrinsics",
-                "model_landmarks")
+                "model_landmarks", "identity")
+# Added to `scans` after the first layout: (name, declaration); a gallery opened for writing
+# gains those it lacks, one opened read-only reads them as empty.
+ADDED_COLUMNS = (("expression", "TEXT NOT NULL DEFAULT '[]'"),
+                 ("quality", "REAL NOT NULL DEFAULT 1.0"),
+                 ("camera_source", "TEXT NOT NULL DEFAULT ''"),
+                 ("surface", "TEXT NOT NULL DEFAULT '[]'"))
 BUSY_TIMEOUT_S = 30.0
 
 
@@ -152,6 +159,10 @@ class Gallery:
                 self._migrate_legacy()
             self._legacy = kind == "legacy" and readonly
             version = self._user_version()
+            if kind == "pointface" and version < SCHEMA_VERSION and not readonly:
+                self._upgrade()
+                version = self._user_version()
+            self._columns = {r[1] for r in self.db.execute("PRAGMA table_info(scans)")}
         except sqlite3.DatabaseError as exc:
             raise GalleryError(f"{self.path}: not a usable pointface gallery ({exc})") from None
         if version > SCHEMA_VERSION:
@@ -217,12 +228,7 @@ class Gallery:
         the fits stay."""
         with self._transaction():
             self.db.execute("DROP TABLE IF EXISTS classifiers")
-            columns = {r[1] for r in self.db.execute("PRAGMA table_info(scans)")}
-            for name, spec in (("expression", "TEXT NOT NULL DEFAULT '[]'"),
-                               ("quality", "REAL NOT NULL DEFAULT 1.0"),
-                               ("camera_source", "TEXT NOT NULL DEFAULT ''")):
-                if name not in columns:
-                    self.db.execute(f"ALTER TABLE scans ADD COLUMN {name} {spec}")
+            self._add_columns()
             for statement in SCHEMA.split(";"):
                 if statement.strip():
                     self.db.execute(statement)
@@ -230,6 +236,20 @@ class Gallery:
             if self.meta("generation") is None:
                 self._set_meta("generation", "0")
             self.db.execute(f"PRAGMA application_id = {APPLICATION_ID}")
+            self.db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+
+    def _add_columns(self):
+        columns = {r[1] for r in self.db.execute("PRAGMA table_info(scans)")}
+        for name, spec in ADDED_COLUMNS:
+            if name not in columns:
+                self.db.execute(f"ALTER TABLE scans ADD COLUMN {name} {spec}")
+
+    def _upgrade(self):
+        """An older pointface gallery opened for writing: the columns it lacks (its fits keep
+        their values; a scan without an identity surface has '[]')."""
+        with self._transaction():
+            self._add_columns()
+            self._set_meta("schema_version", str(SCHEMA_VERSION))
             self.db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
 
     def _user_version(self) -> int:
@@ -311,6 +331,7 @@ class Gallery:
                                f"({settings.get('model_fingerprint')}); pass --model "
                                f"{stored['model_path']}{hint}")
         for key, option in (("method", "--method"), ("components", "--components"),
+                            ("identity", "--identity"),
                             ("band", "--band/--near/--far"), ("intrinsics", "--intrinsics"),
                             ("model_landmarks", "--model-landmarks")):
             if key in stored and key in settings and stored[key] != settings[key]:
@@ -346,12 +367,13 @@ class Gallery:
                     cur = self.db.execute(
                         "INSERT OR IGNORE INTO scans(person_id, path, sha256, coefficients, pose, "
                         "metrics, method, model_fingerprint, fitted_at, expression, quality, "
-                        "camera_source) VALUES(?,?,?,?,?,?,?,?,?,?,?,?)",
+                        "camera_source, surface) VALUES(?,?,?,?,?,?,?,?,?,?,?,?,?)",
                         (pid, str(path), sha, json.dumps(list(map(float, result.shape_coefficients))),
                          json.dumps(result.pose.to_dict()), result_json(result.metrics),
                          result.method, result.model_fingerprint, now,
                          json.dumps(list(map(float, result.expression_coefficients))),
-                         quality_weight(result), result.camera.get("source", "")))
+                         quality_weight(result), result.camera.get("source", ""),
+                         json.dumps(list(map(float, result.identity_surface)))))
                     if cur.rowcount:
                         added += 1
                     else:
@@ -393,9 +415,10 @@ class Gallery:
             "scans.person_id = people.id GROUP BY people.id ORDER BY name").fetchall()]
 
     def scans(self, person: str | None = None) -> list[dict]:
-        extra = ", expression, quality, camera_source" if not self._legacy else ""
+        added = [name for name, _ in ADDED_COLUMNS if name in self._columns]
         query = ("SELECT name, path, sha256, coefficients, pose, metrics, method, fitted_at"
-                 f"{extra} FROM scans JOIN people ON people.id = person_id")
+                 f"{''.join(', ' + name for name in added)} FROM scans JOIN people ON "
+                 "people.id = person_id")
         rows = self._read(query + (" WHERE name = ?" if person else "") + " ORDER BY name, scans.id",
                           (person,) if person else ()).fetchall()
         if person and not rows:
@@ -410,18 +433,34 @@ class Gallery:
                 raise GalleryError(f"{where} pose) has no rotation of three numbers")
             metrics = _json_dict(r[5], f"{where} metrics)")
             metrics = {k: v for k, v in metrics.items() if isinstance(v, (int, float, type(None)))}
+            more = dict(zip(added, r[8:]))
             out.append({"person": str(r[0]), "path": str(r[1]), "sha256": str(r[2]),
                         "coefficients": _numbers(r[3], f"{where} coefficients)"),
                         "pose": pose, "metrics": metrics, "method": str(r[6]),
                         "fitted_at": r[7],
-                        "expression": _numbers(r[8], f"{where} expression)") if extra else [],
-                        "quality": _quality(r[9], f"{where} quality)") if extra else 1.0,
-                        "camera_source": r[10] if extra else ""})
+                        "expression": _numbers(more.get("expression", "[]"), f"{where} expression)"),
+                        "quality": _quality(more.get("quality", 1.0), f"{where} quality)"),
+                        "camera_source": str(more.get("camera_source", "")),
+                        "surface": _numbers(more.get("surface", "[]"), f"{where} surface)")})
         return out
+
+    def identity(self) -> str:
+        """What the gallery compares ("surface" or "coefficients"; recognition/identity.py):
+        as recorded at its first enrolment; galleries from before the identity surface compare
+        coefficients."""
+        from .identity import DEFAULT_IDENTITY, IDENTITIES
+
+        settings = self.settings()
+        if not settings and self._read("SELECT 1 FROM scans LIMIT 1").fetchone() is None:
+            return DEFAULT_IDENTITY  # nothing enrolled yet
+        identity = settings.get("identity") or "coefficients"
+        if identity not in IDENTITIES:
+            raise GalleryError(f"{self.path}: corrupt gallery (identity {printable(str(identity))!r})")
+        return identity
 
     def to_frame(self):
         """Every enrolled scan as a pandas DataFrame: person, path, quality, method, fitted_at,
-        RMSE, rotation, coefficients a1..aN and expression e1..eM."""
+        RMSE, rotation, coefficients a1..aN, expression e1..eM and identity surface s1..sC."""
         import pandas as pd
 
         return pd.DataFrame([{"person": r["person"], "path": r["path"], "sha256": r["sha256"],
@@ -429,19 +468,22 @@ class Gallery:
                               "rmse_mm": r["metrics"].get("rmse_mm"),
                               **{f"rotation_{a}_deg": v for a, v in zip("xyz", r["pose"].get("rotation_deg", ()))},
                               **{f"a{i + 1}": c for i, c in enumerate(r["coefficients"])},
-                              **{f"e{i + 1}": c for i, c in enumerate(r["expression"])}}
+                              **{f"e{i + 1}": c for i, c in enumerate(r["expression"])},
+                              **{f"s{i + 1}": h for i, h in enumerate(r["surface"])}}
                              for r in self.scans()])
 
     def samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Identity coefficients X (n, k), person names y (n,) and quality weights w (n,) of
-        every enrolled scan."""
+        """Identity vectors X (n, k) (the gallery's `identity`), person names y (n,) and quality
+        weights w (n,) of every enrolled scan."""
         rows = self.scans()
         if not rows:
             raise GalleryError(f"{self.path}: the gallery is empty; enrol people first")
-        lengths = {len(r["coefficients"]) for r in rows}
+        key = "surface" if self.identity() == "surface" else "coefficients"
+        lengths = {len(r[key]) for r in rows}
         if len(lengths) != 1 or 0 in lengths:
-            raise GalleryError(f"{self.path}: corrupt gallery (scans with {sorted(lengths)} coefficients)")
-        return (np.array([r["coefficients"] for r in rows], float), np.array([r["person"] for r in rows]),
+            raise GalleryError(f"{self.path}: corrupt gallery (scans with {sorted(lengths)} "
+                               f"{'identity surface cells' if key == 'surface' else 'coefficients'})")
+        return (np.array([r[key] for r in rows], float), np.array([r["person"] for r in rows]),
                 np.array([r["quality"] for r in rows], float))
 
     # ---- the trained identifier, cached as plain data -------------------------------------------
@@ -500,6 +542,11 @@ def _unfit_reason(result, settings) -> str | None:
                 f"{settings['components']}")
     if not all(math.isfinite(a) for a in result.shape_coefficients):
         return "coefficients that are not finite"
+    if settings.get("identity") == "surface":
+        if not result.identity_surface:
+            return "no identity surface (a fit made before pointface measured it)"
+        if not all(math.isfinite(h) for h in result.identity_surface):
+            return "an identity surface that is not finite"
     return None
 
 

@@ -14,6 +14,7 @@ import numpy as np
 
 from ..errors import GalleryError
 from .gallery import Gallery, file_sha256
+from .identity import identity_vector
 from .openset import DEFAULT_FRR, Match
 
 
@@ -32,6 +33,7 @@ class Acquisition:
     intrinsics: str | None = None
     depth_scale: float | None = None
     seed: int = 0
+    identity: str | None = None  # "surface" or "coefficients" (identity.py); a new gallery's only
 
     def resolved(self, gallery: Gallery):
         """(model path, FitOptions, Preprocessing, settings dict) with the gallery's stored
@@ -60,7 +62,7 @@ class Acquisition:
         intrinsics = self.intrinsics or (None if stored_intrinsics in (None, "auto") else stored_intrinsics)
         settings = {"model_path": str(getattr(model_path, "path", model_path)), "method": method,
                     "components": int(components), "band": band, "intrinsics": intrinsics or "auto",
-                    "model_landmarks": landmarks}
+                    "model_landmarks": landmarks, "identity": self.identity or gallery.identity()}
         return model_path, options, preprocessing, settings, intrinsics
 
 
@@ -164,7 +166,8 @@ def identify_files(gallery: Gallery, paths, acquisition: Acquisition = Acquisiti
         raise GalleryError(f"{gallery.path}: the gallery is empty; enrol people first")
     model_path, options, preprocessing, settings, intrinsics = _model_and_settings(gallery, acquisition)
     identifier = gallery.identifier(classifier or DEFAULT_CLASSIFIER, target_frr)
-    if identifier.n_features_in_ != options.components:
+    identity = settings["identity"]
+    if identity == "coefficients" and identifier.n_features_in_ != options.components:
         raise GalleryError(f"{gallery.path}: the gallery's fits have {identifier.n_features_in_} "
                            f"coefficients, not {options.components}")
     results = fit_many(list(map(str, paths)), model_path, options, intrinsics_spec=intrinsics,
@@ -176,17 +179,22 @@ def identify_files(gallery: Gallery, paths, acquisition: Acquisition = Acquisiti
             answers.append(ProbeAnswer(path, None, "error", (error,)))
         elif not result.ok:
             answers.append(ProbeAnswer(path, None, result.status, (describe_failure(result),), (result,)))
+        elif len(identity_vector(result, identity)) != identifier.n_features_in_:
+            raise GalleryError(f"{gallery.path}: the gallery's identity {identity} has "
+                               f"{identifier.n_features_in_} values, the fit of {path} "
+                               f"{len(identity_vector(result, identity))}")
         else:
             good.append((path, result))
     if fuse:
         if not good:
             return answers
-        X = np.array([r.shape_coefficients for _, r in good], float)
+        X = np.array([identity_vector(r, identity) for _, r in good])
         w = np.array([quality_weight(r) for _, r in good])
         match = identifier.identify_fused(X, w, threshold)
         return [ProbeAnswer(", ".join(p for p, _ in good), match, "ok", (),
                             tuple(r for _, r in good))] + answers
-    matches = identifier.identify(np.array([r.shape_coefficients for _, r in good], float), threshold) if good else []
+    matches = identifier.identify(np.array([identity_vector(r, identity) for _, r in good]),
+                                  threshold) if good else []
     by_path = {p: ProbeAnswer(p, m, "ok", (), (r,)) for (p, r), m in zip(good, matches)}
     failed = {a.scan: a for a in answers}
     return [by_path.get(str(p)) or failed[str(p)] for p, _, _ in results]

@@ -1,0 +1,92 @@
+"""The identity surface of a fit: the measured face above the mouth, as heights over the mean face.
+
+A model with 20 identity components cannot follow a real face closely, and on real Kinect v2
+frames its fitted coefficients moved between frames of one person about as much as they differ
+between people (rank-1 83 % on kinect2-faces). The scan itself holds more: where the fitted face
+meets the scan, the scan's offset along the fitted surface's normal is detail the model could not
+express. The identity surface adds that detail to the fitted *neutral* face (the expression the
+model fitted taken out), and measures the result against the model's mean face along the mean
+face's normals, averaged over cells of CELL_MM x CELL_MM (in the model's x, y, from its nose tip)
+of the inner face's vertices above BELOW_NOSE_MM under the nose tip (mouth and jaw move with
+expression; the nose, eyes, brows and forehead hardly do). One number per cell, in mm.
+
+Where the scan is not seen (a hole, the far side of a turned face, more than MAX_GAP_MM away
+along the camera ray) a vertex keeps the fitted surface's offset: the cell then leans on the
+model, never on a guess. Measured on kinect2-faces (BENCHMARKS.md "Recognition"): the whitened
+classifier names 98 % of the frames right from the identity surface, 83 % from the coefficients.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from ..camera import backproject, project
+from ..depth import DepthMap
+from ..mesh import VertexNormals
+from ..models import MorphableModel
+from ..pose import MODEL_TO_CAMERA, Pose
+
+CELL_MM = 10.0          # cell side: averages ~40 vertices, so Kinect noise (1-2 mm) drops to ~0.3
+BELOW_NOSE_MM = 15.0    # cells start this far under the nose tip: the mouth is left out
+MAX_GAP_MM = 10.0       # along the camera ray: farther, the pixel is something else (hair, a hand)
+MIN_FACING = 0.2        # a vertex whose normal turns further from the camera is not seen
+
+
+@dataclass(frozen=True, eq=False)
+class SurfaceLayout:
+    """Which vertices the identity surface uses and the cell of each, for one model."""
+
+    vertices: np.ndarray      # (m,) vertex indices
+    cells: np.ndarray         # (m,) cell number of each, 0..n_cells-1
+    n_cells: int
+    mean: np.ndarray          # (m, 3) the mean face at those vertices
+    mean_normals: np.ndarray  # (m, 3) its unit normals
+    normals: VertexNormals    # of the whole mesh (the fitted instance's)
+
+
+@lru_cache(maxsize=4)
+def surface_layout(model: MorphableModel) -> SurfaceLayout:
+    """The cells of `model`'s inner face above the mouth (models are compared by identity: a
+    gallery holds fits of one model, whose fingerprint it checks)."""
+    normals = VertexNormals(model.triangles, model.n_vertices)
+    tip = model.mean[model.nose_tip]
+    rel = model.mean - tip
+    use = np.flatnonzero(model.regions["inner_face"] & (rel[:, 1] > -BELOW_NOSE_MM))
+    key = np.floor(rel[use, :2] / CELL_MM).astype(np.int64)
+    _, cells = np.unique(key, axis=0, return_inverse=True)
+    cells = cells.ravel()
+    return SurfaceLayout(vertices=use, cells=cells, n_cells=int(cells.max()) + 1 if len(use) else 0,
+                         mean=model.mean[use], mean_normals=normals(model.mean)[use], normals=normals)
+
+
+def identity_surface(face: DepthMap, model: MorphableModel, pose: Pose, alpha, beta=()) -> np.ndarray:
+    """(n_cells,) mm: the measured face's height over the mean face per cell (see the module)."""
+    layout = surface_layout(model)
+    idx = layout.vertices
+    alpha = np.asarray(alpha, float)
+    beta = np.asarray(beta, float)
+    neutral = model.instance(alpha, vertices=idx)
+    fitted_all = model.instance(alpha, beta if len(beta) else None)
+    fitted = fitted_all[idx]
+    n = layout.normals(fitted_all)[idx]
+    camera = pose.apply(fitted)
+    facing = (n @ (pose.rotation @ MODEL_TO_CAMERA).T)[:, 2] < -MIN_FACING  # toward the camera
+    k = face.intrinsics
+    h, w = face.shape
+    in_front = camera[:, 2] > 0
+    uv = np.zeros((len(idx), 2), np.int64)
+    uv[in_front] = np.rint(project(k, camera[in_front])).astype(np.int64)
+    inside = in_front & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    z = np.zeros(len(idx))
+    z[inside] = face.depth_mm[uv[inside, 1], uv[inside, 0]]
+    seen = inside & facing & (z > 0) & (np.abs(z - camera[:, 2]) < MAX_GAP_MM)
+    observed = backproject(k, uv[:, 0], uv[:, 1], z)
+    in_model = np.linalg.solve(pose.linear, (observed - np.asarray(pose.translation_mm)).T).T
+    detail = np.where(seen, np.sum(n * (in_model - fitted), axis=1), 0.0)
+    surface = neutral + detail[:, None] * n
+    height = np.sum(layout.mean_normals * (surface - layout.mean), axis=1)
+    sums = np.bincount(layout.cells, weights=height, minlength=layout.n_cells)
+    counts = np.bincount(layout.cells, minlength=layout.n_cells)
+    return sums / np.maximum(counts, 1)

@@ -1,0 +1,26 @@
+"""What recognition compares of a fit: its identity surface (default) or its shape coefficients.
+
+- "surface": the measured face above the mouth as heights over the mean face, one per cell of
+  10 mm (fitting/identity_surface.py). On the real people of kinect2-faces the whitened classifier
+  named 98 % of the frames right with it (83 % with the coefficients): the model's 20 components
+  cannot follow a real face, the scan can.
+- "coefficients": the fitted shape coefficients in sigmas, as in the thesis.
+
+A gallery records which one it was enrolled with; galleries made before the identity surface
+existed hold coefficients and go on using them.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+IDENTITIES = ("surface", "coefficients")
+DEFAULT_IDENTITY = "surface"
+TABLE_PREFIX = {"surface": "s", "coefficients": "a"}  # fit-table columns s1..sC, a1..aN
+
+
+def identity_vector(result, identity: str) -> np.ndarray:
+    """The vector of a FitResult that `identity` names."""
+    if identity not in IDENTITIES:
+        raise ValueError(f"identity must be one of {', '.join(IDENTITIES)}, got {identity!r}")
+    values = result.identity_surface if identity == "surface" else result.shape_coefficients
+    return np.asarray(values, float)
