@@ -12,7 +12,8 @@ expression; the nose, eyes, brows and forehead hardly do). One number per cell, 
 
 Where the scan is not seen (a hole, the far side of a turned face, more than MAX_GAP_MM away
 along the camera ray) a vertex keeps the fitted surface's offset: the cell then leans on the
-model, never on a guess. Measured on kinect2-faces (BENCHMARKS.md "Recognition"): the whitened
+model, never on a guess. The detail is clipped at MAX_DETAIL_MM, so that what lies in front of
+the face (a fringe, glasses, a hand) moves a cell a little, not by its own thickness. Measured on kinect2-faces (BENCHMARKS.md "Recognition"): the whitened
 classifier names 98 % of the frames right from the identity surface, 83 % from the coefficients.
 """
 from __future__ import annotations
@@ -32,6 +33,11 @@ CELL_MM = 10.0          # cell side: averages ~40 vertices, so Kinect noise (1-2
 BELOW_NOSE_MM = 15.0    # cells start this far under the nose tip: the mouth is left out
 MAX_GAP_MM = 10.0       # along the camera ray: farther, the pixel is something else (hair, a hand)
 MIN_FACING = 0.2        # a vertex whose normal turns further from the camera is not seen
+# The detail counts up to this far off the fitted face: what a person's face has beyond the
+# model's span is a few mm, a fringe, glasses or a hand is more. Measured (9 simulated people in
+# hard scenes, 20 components): unclipped, 46 % of strangers' scans were rejected, clipped at 3 mm
+# 87 % (by coefficients 92 %); on kinect2-faces rank-1 98.1 -> 97.4 %, strangers 38 -> 48 %.
+MAX_DETAIL_MM = 3.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -84,7 +90,8 @@ def identity_surface(face: DepthMap, model: MorphableModel, pose: Pose, alpha, b
     seen = inside & facing & (z > 0) & (np.abs(z - camera[:, 2]) < MAX_GAP_MM)
     observed = backproject(k, uv[:, 0], uv[:, 1], z)
     in_model = np.linalg.solve(pose.linear, (observed - np.asarray(pose.translation_mm)).T).T
-    detail = np.where(seen, np.sum(n * (in_model - fitted), axis=1), 0.0)
+    detail = np.where(seen, np.clip(np.sum(n * (in_model - fitted), axis=1), -MAX_DETAIL_MM,
+                                    MAX_DETAIL_MM), 0.0)
     surface = neutral + detail[:, None] * n
     height = np.sum(layout.mean_normals * (surface - layout.mean), axis=1)
     sums = np.bincount(layout.cells, weights=height, minlength=layout.n_cells)

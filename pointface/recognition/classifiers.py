@@ -171,7 +171,10 @@ KERNELS = {"linear": {"kernel": "linear"},
 class SVMClassifier(ClassifierMixin, BaseEstimator):
     """One-versus-all SVMs, winner takes all by decision value (thesis 7.3)."""
 
-    _state_arrays = ("support_vectors_", "dual_coef_", "intercept_", "offsets_")
+    # The one-versus-all SVMs share their support vectors (every one is an enrolled scan): they
+    # are stored once (samples_), each SVM's as indices into them (support_). With 1000 people a
+    # probe's kernel is then 7000 products, not 50,000, and the cached state a tenth the size.
+    _state_arrays = ("samples_", "support_", "dual_coef_", "intercept_", "offsets_")
 
     def __init__(self, *, kernel: str = "polynomial", C: float = 10.0):
         self.kernel = kernel
@@ -187,27 +190,31 @@ class SVMClassifier(ClassifierMixin, BaseEstimator):
         self.classes_, codes = _codes(y)
         variance = X.var()
         self.gamma_ = 1.0 / (X.shape[1] * variance) if variance > 0 else 1.0  # gamma="scale"
-        vectors, duals, intercepts, offsets = [], [], [], [0]
+        support, duals, intercepts, offsets = [], [], [], [0]
         if len(self.classes_) > 1:
             for c in range(len(self.classes_)):
                 svc = SVC(C=self.C, gamma=self.gamma_, **KERNELS[self.kernel])
                 svc.fit(X, codes == c, sample_weight=w)
                 sign = 1.0 if svc.classes_[1] else -1.0  # decision > 0 means "this person"
-                vectors.append(svc.support_vectors_)
+                support.append(svc.support_)
                 duals.append(sign * svc.dual_coef_[0])
                 intercepts.append(sign * svc.intercept_[0])
-                offsets.append(offsets[-1] + len(svc.support_vectors_))
+                offsets.append(offsets[-1] + len(svc.support_))
         else:  # one person: every probe is most like them; the open-set gate decides
-            vectors, duals, intercepts = [np.zeros((0, X.shape[1]))], [np.zeros(0)], [0.0]
+            support, duals, intercepts = [np.zeros(0, np.int64)], [np.zeros(0)], [0.0]
             offsets.append(0)
-        self.support_vectors_ = np.concatenate(vectors)
+        rows = np.concatenate(support).astype(np.int64)
+        used = np.unique(rows)
+        self.samples_ = X[used]
+        self.support_ = np.searchsorted(used, rows).astype(np.int64)
         self.dual_coef_ = np.concatenate(duals)
         self.intercept_ = np.asarray(intercepts, float)
         self.offsets_ = np.asarray(offsets, np.int64)
         return self
 
     def _kernel(self, X):
-        k = X @ self.support_vectors_.T
+        """(n, len(samples_)): the kernel of each row with each stored sample."""
+        k = X @ self.samples_.T
         spec = KERNELS[self.kernel]
         if spec["kernel"] == "linear":
             return k
@@ -219,7 +226,7 @@ class SVMClassifier(ClassifierMixin, BaseEstimator):
         X = validate_data(self, X, reset=False)
         if len(self.classes_) == 1:
             return np.zeros((len(X), 1))
-        weighted = self._kernel(X) * self.dual_coef_
+        weighted = self._kernel(X)[:, self.support_] * self.dual_coef_
         per_class = np.add.reduceat(weighted, self.offsets_[:-1], axis=1)
         empty = self.offsets_[1:] == self.offsets_[:-1]  # reduceat repeats a column for those
         per_class[:, empty] = 0.0
@@ -276,15 +283,18 @@ def classifier_from_state(params: dict, arrays: dict):
         if cls is SVMClassifier:
             clf.gamma_ = float(params["gamma"])
         for name in cls._state_arrays:
-            setattr(clf, name, np.asarray(arrays[name], dtype=np.int64 if name == "offsets_" else float))
+            integer = name in ("offsets_", "support_")
+            setattr(clf, name, np.asarray(arrays[name], dtype=np.int64 if integer else float))
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"not a stored classifier ({exc})") from None
     n, k = len(clf.classes_), clf.n_features_in_
     shapes_ok = (clf.centroids_.shape == (n, k) and clf.transform_.shape == (k, k)
                  and clf.counts_.shape == (n,)) if cls is not SVMClassifier else (
-        clf.support_vectors_.shape[1:] == (k,) and clf.offsets_.shape == (n + 1,)
-        and clf.intercept_.shape == (n,) and len(clf.dual_coef_) == len(clf.support_vectors_)
-        and clf.offsets_[-1] == len(clf.support_vectors_))
+        clf.samples_.ndim == 2 and clf.samples_.shape[1] == k and clf.offsets_.shape == (n + 1,)
+        and clf.intercept_.shape == (n,) and clf.dual_coef_.shape == clf.support_.shape == (len(clf.support_),)
+        and clf.offsets_[0] == 0 and clf.offsets_[-1] == len(clf.support_)
+        and bool(np.all(np.diff(clf.offsets_) >= 0))
+        and (len(clf.support_) == 0 or (0 <= clf.support_.min() and clf.support_.max() < len(clf.samples_))))
     if not shapes_ok:
         raise ValueError("not a stored classifier (array shapes do not match)")
     return clf

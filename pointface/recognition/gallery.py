@@ -31,7 +31,7 @@ from ..errors import GalleryError
 
 APPLICATION_ID = 0x50744663  # "PtFc"
 SCHEMA_VERSION = 3  # 3: scans hold the identity surface (older galleries gain the column)
-IDENTIFIER_FORMAT = 1  # bump when the stored identifier's layout changes: old caches retrain
+IDENTIFIER_FORMAT = 2  # bump when the stored identifier's layout changes: old caches retrain
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS people (

@@ -1,0 +1,138 @@
+"""The identity surface: what recognition compares of a fit, and galleries that hold it."""
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pointface.errors import GalleryError
+from pointface.fitting import FitOptions, FitResult, fit
+from pointface.fitting.identity_surface import surface_layout
+from pointface.pose import Pose
+from pointface.recognition import Gallery
+
+PEOPLE = Path(__file__).resolve().parents[1] / "data" / "people"
+
+
+@pytest.fixture(scope="module")
+def default_model():
+    from pointface.models import load_model
+
+    return load_model("default")
+
+
+def _true_heights(model, alpha):
+    """The identity surface of the model instance itself: its heights over the mean face along
+    the mean face's normals, averaged per cell (as identity_surface.py defines them)."""
+    layout = surface_layout(model)
+    shape = model.instance(alpha, vertices=layout.vertices)
+    return _cell_means(layout, np.sum(layout.mean_normals * (shape - layout.mean), axis=1))
+
+
+def _cell_means(layout, values):
+    return (np.bincount(layout.cells, values, layout.n_cells)
+            / np.bincount(layout.cells, minlength=layout.n_cells))
+
+
+def test_the_surface_measures_what_the_model_cannot_make(default_model):
+    """A face with a bump on the forehead that no combination of the model's components makes:
+    the fitted coefficients miss it, the identity surface measures it from the scan."""
+    from dataclasses import replace
+
+    from pointface.camera import KINECT_V1
+    from pointface.depth import DepthMap, check_depth_map, preprocess
+    from pointface.mesh import vertex_normals
+    from pointface.synth import synthesize
+
+    m = default_model
+    rel = m.mean - m.mean[m.nose_tip]
+    bump = 4.0 * np.exp(-((rel[:, 0] / 12.0) ** 2 + ((rel[:, 1] - 55.0) / 12.0) ** 2) / 2)
+    bumped = replace(m, mean=m.mean + bump[:, None] * vertex_normals(m.mean, m.triangles))
+    rng = np.random.default_rng(5)
+    alpha = np.clip(rng.standard_normal(m.n_components), -2, 2)
+    depth, _ = synthesize(bumped, rng=rng, coefficients=alpha)
+    result = fit(preprocess(DepthMap(check_depth_map(depth), KINECT_V1)), m, FitOptions(components=20))
+    assert result.ok, result.reasons
+    layout = surface_layout(m)
+    bump_cells = _cell_means(layout, bump[layout.vertices])
+    truth = _true_heights(m, alpha) + bump_cells
+    measured = np.asarray(result.identity_surface)
+    model_only = _true_heights(m, result.shape_coefficients)
+    on = bump_cells > 1.5
+    assert on.sum() >= 3
+    error, model_error = (np.abs(x[on] - truth[on]).mean() for x in (measured, model_only))
+    print(f"bump cells: identity surface {error:.2f} mm off, the fitted model {model_error:.2f} mm")
+    assert error < 0.5 * model_error and error < 1.0
+    assert np.abs(measured - truth)[bump_cells < 0.1].mean() < 1.0  # and nothing where none is
+
+
+def test_real_frames_of_one_person_are_nearer_than_another_persons(default_model):
+    """Four real Kinect v2 frames of two people (data/people: other expressions and head turns):
+    each frame's nearest other frame by identity surface is its own person's."""
+    from pointface.pipeline import fit_file
+
+    frames = [PEOPLE / p / f for p in ("person01", "person03") for f in ("01.png", "15.png")]
+    surfaces = []
+    for path in frames:
+        result, _ = fit_file(path, default_model)
+        assert result.ok, (path, result.reasons)
+        surfaces.append(result.identity_surface)
+    X = np.array(surfaces)
+    distances = np.linalg.norm(X[:, None] - X[None], axis=2)
+    np.fill_diagonal(distances, np.inf)
+    assert distances.argmin(axis=1).tolist() == [1, 0, 3, 2], distances.round(1)
+
+
+def _result(surface=(), coefficients=(1.0, 2.0, 3.0)):
+    return FitResult(tuple(coefficients), (), Pose(), {"relative_error_percent": 1.0}, {},
+                     "gauss-newton", "m", "default", "abc", {"fit_s": 0.1},
+                     checks={"inlier_share": 0.9, "robust_residual_mm": 1.0},
+                     identity_surface=tuple(surface))
+
+
+SETTINGS = {"model_path": "default", "model_fingerprint": "abc", "method": "gauss-newton",
+            "components": 3, "band": "auto", "intrinsics": "auto", "identity": "surface"}
+
+
+def test_a_surface_gallery_compares_surfaces_and_refuses_fits_without_one(tmp_path):
+    g = Gallery(tmp_path / "g.sqlite")
+    assert g.identity() == "surface"  # a new gallery
+    g.enrol("alice", [("a.png", "h1", _result([1, 2, 3, 4])), ("b.png", "h2", _result([1, 2, 3, 5]))],
+            SETTINGS)
+    X, y, _ = g.samples()
+    assert X.tolist() == [[1, 2, 3, 4], [1, 2, 3, 5]] and g.identity() == "surface"
+    assert "s4" in g.to_frame().columns
+    with pytest.raises(GalleryError, match="c.png: not enrolled: no identity surface"):
+        g.enrol("bob", [("c.png", "h3", _result())], SETTINGS)
+    with pytest.raises(GalleryError, match="identity surface, not coefficients"):
+        g.enrol("bob", [("c.png", "h3", _result([1, 2, 3, 6]))], {**SETTINGS, "identity": "coefficients"})
+
+
+def _schema_2_gallery(path):
+    """A gallery as pointface wrote it before the identity surface (schema 2)."""
+    from pointface.recognition.gallery import APPLICATION_ID, SCHEMA
+
+    db = sqlite3.connect(path)
+    db.executescript(SCHEMA.replace("    surface TEXT NOT NULL DEFAULT '[]',\n", ""))
+    db.executescript(f"""
+        PRAGMA application_id = {APPLICATION_ID}; PRAGMA user_version = 2;
+        INSERT INTO meta VALUES ('schema_version', '2'), ('generation', '1'), ('settings',
+            '{{"model_path": "default", "model_fingerprint": "abc", "components": 3}}');
+        INSERT INTO people VALUES (1, 'alice', 'then');
+        INSERT INTO scans(person_id, path, sha256, coefficients, pose, metrics, method,
+            model_fingerprint, fitted_at) VALUES
+            (1, 'a.png', 'h1', '[1, 2, 3]', '{{}}', '{{}}', 'gauss-newton', 'abc', 'then');
+    """)
+    db.close()
+
+
+def test_an_older_gallery_keeps_comparing_coefficients_and_gains_the_column(tmp_path):
+    path = tmp_path / "old.sqlite"
+    _schema_2_gallery(path)
+    readonly = Gallery(path, readonly=True)
+    assert readonly.identity() == "coefficients" and readonly.samples()[0].tolist() == [[1, 2, 3]]
+    readonly.close()
+    g = Gallery(path)
+    assert int(g.db.execute("PRAGMA user_version").fetchone()[0]) == 3
+    assert "surface" in {r[1] for r in g.db.execute("PRAGMA table_info(scans)")}
+    assert g.identity() == "coefficients" and g.samples()[0].tolist() == [[1, 2, 3]]
