@@ -13,8 +13,10 @@ expression; the nose, eyes, brows and forehead hardly do). One number per cell, 
 Where the scan is not seen (a hole, the far side of a turned face, more than MAX_GAP_MM away
 along the camera ray) a vertex keeps the fitted surface's offset: the cell then leans on the
 model, never on a guess. The detail is clipped at MAX_DETAIL_MM, so that what lies in front of
-the face (a fringe, glasses, a hand) moves a cell a little, not by its own thickness. Measured on kinect2-faces (BENCHMARKS.md "Recognition"): the whitened
-classifier names 98 % of the frames right from the identity surface, 83 % from the coefficients.
+the face (a fringe, glasses, a hand) moves a cell a little, not by its own thickness.
+
+Measured on kinect2-faces (BENCHMARKS.md "Recognition"): the whitened classifier names 97.4 %
+of the frames right from the identity surface, 83.2 % from the coefficients.
 """
 from __future__ import annotations
 
