@@ -34,6 +34,7 @@ from pointface.pose import Pose  # noqa: E402
 from pointface.recognition import CLASSIFIERS, Gallery  # noqa: E402
 
 FACES = SHARED / "data" / "kinect2-faces"
+DEFAULT = load_model("default")  # the fitted model: the gate's population covariance
 OUT = ROOT / "benchmarks" / "out"
 PERCENT = ("rank1", "false_rejection", "strangers_rejected", "open_set_accuracy",
            "dir_at_fpir_0.01", "dir_at_fpir_0.05", "dir_at_fpir_0.1")
@@ -62,7 +63,7 @@ def one_person_enrolled(fits):
     rows = []
     for a, b in itertools.permutations(sorted(fits.person.unique()), 2):
         pair = fits[fits.person.isin([a, b])]
-        summary, scores = open_set_protocol(pair, classifiers=["whitened"])
+        summary, scores = open_set_protocol(pair, classifiers=["whitened"], model=DEFAULT)
         part = scores[scores.stranger == b]
         known, strangers = part[part.enrolled], part[~part.enrolled]
         rows.append({"false_rejection": 1 - known.accepted.mean(),
@@ -76,6 +77,7 @@ def fused(fits, lengths=(1, 3, 6), enrolled=5):
     fold protocol above, whitened)."""
     from pointface.dataset import coefficient_matrix
     from pointface.recognition import Identifier
+    from pointface.recognition.identity import population_covariance
 
     fits = fits.reset_index(drop=True)
     ok = (fits.status == "ok").to_numpy()
@@ -88,7 +90,8 @@ def fused(fits, lengths=(1, 3, 6), enrolled=5):
         right = accepted = known = rejected = strangers = 0
         for stranger in sorted(fits.person.unique()):
             train = enrol & (fits.person != stranger).to_numpy()
-            identifier = Identifier("whitened").fit(X[train], fits.person[train], w[train])
+            identifier = Identifier("whitened", population_covariance=population_covariance(
+                "surface", X.shape[1], DEFAULT)).fit(X[train], fits.person[train], w[train])
             for person in sorted(fits.person.unique()):
                 probes = np.flatnonzero(ok & (~enrol | (person == stranger))
                                         & (fits.person == person).to_numpy())
@@ -133,13 +136,13 @@ def latency(people=1000, scans=7, k=104):
         probe = centres[123] + 0.3 * rng.standard_normal(k)
         for name in CLASSIFIERS:
             start = time.perf_counter()
-            g.identifier(name, 0.05)
+            g.identifier(name, 0.05, DEFAULT)
             train_s = time.perf_counter() - start
             times = []
             for _ in range(20):
                 start = time.perf_counter()
                 with Gallery(path, create=False, readonly=True) as gallery:
-                    match = gallery.identifier(name, 0.05).identify(probe)[0]
+                    match = gallery.identifier(name, 0.05, DEFAULT).identify(probe)[0]
                 times.append(time.perf_counter() - start)
             rows.append({"classifier": name, "identify one probe (ms)": round(1000 * float(np.median(times)), 1),
                          "train + calibrate once (s)": round(train_s, 1),
@@ -162,7 +165,7 @@ def main():
              "Percentages over all folds.", ""]
     if FACES.exists():
         fits = real_people(args.refit)
-        summary, scores = open_set_protocol(fits)
+        summary, scores = open_set_protocol(fits, model=DEFAULT)
         from pointface.plots import recognition_figure
 
         recognition_figure(scores, "whitened", ROOT / "benchmarks" / "recognition.png")
@@ -185,7 +188,7 @@ def main():
                   "for the frames being several, so a fused stranger also comes closer):", "",
                   markdown_table(fused(fits)), ""]
         print("\n".join(lines), flush=True)
-    default = load_model("default")
+    default = DEFAULT
     for label, components, hard in (
             ("in hard scenes (torso, wall or chair, flying pixels, fringes, beards, glasses, "
              "hands; 0.65-1.1 m, yaw to +-30 deg), made from all 20 modes and fitted with 10: "
@@ -194,7 +197,7 @@ def main():
             ("in the plain simulator (head alone, 0.7 m, yaw to +-20 deg), fitted with 20: the "
              "best case", 20, False)):
         fits = fit_people(default, 9, 12, FitOptions(components=components), seed=1, hard=hard)
-        summary, _ = open_set_protocol(fits)
+        summary, _ = open_set_protocol(fits, model=DEFAULT)
         coefficients, _ = open_set_protocol(fits, classifiers=["whitened"], identity="coefficients")
         c = coefficients.iloc[0]
         ok = int((fits.status == "ok").sum())

@@ -66,5 +66,5 @@ probes = [ROOT / "data" / "people" / p / "22.png" for p in ("person01", "person0
 for answer in identify_files(gallery, probes):
     m = answer.match
     print(Path(answer.scan).parent.name, "->", answer.person,
-          f"(best {m.best}, distance {m.distance:.2f}, limit {m.threshold:.2f})" if m else answer.status)
+          f"(best {m.best}, evidence {m.evidence:+.1f}, limit {m.threshold:+.1f})" if m else answer.status)
 print(gallery.to_frame()[["person", "path", "quality"]].head())

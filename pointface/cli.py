@@ -595,7 +595,6 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
       pointface enrol alice scans/alice/*.png
       pointface enrol bob bob1.png bob2.png --db team.sqlite --workers 2
     """
-    from .recognition import DEFAULT_CLASSIFIER, DEFAULT_FRR
     from .recognition.gallery import printable
     from .recognition.workflow import enrol_files
 
@@ -628,7 +627,6 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
                        "unchanged", err=True)
             sys.exit(EXIT_FIT_FAILED if report.refused else EXIT_BAD_INPUT)
         return
-    gallery.identifier(DEFAULT_CLASSIFIER, DEFAULT_FRR)  # train and calibrate now, not per probe
     click.echo(f"enrolled {report.added} scan(s) of {printable(person)} in {gallery.path}")
 
 
@@ -645,9 +643,9 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
                    "min-distance, weighted (thesis eq. 7.1), svm-linear, svm-quadratic, svm "
                    "(one-vs-all, polynomial kernel). Whether to accept is decided alike for all.")
 @click.option("--threshold", type=float, default=None,
-              help="Reject a best match farther than this from the person's mean, in within-"
-                   "person standard deviations (default: calibrated on the gallery to a 5 % "
-                   "false-rejection rate).")
+              help="Reject a best match whose evidence (the log-likelihood ratio of the person "
+                   "against anyone in the population) is below this (default: calibrated on the "
+                   "gallery to a 5 % false-rejection rate; 0: as likely the person as anyone).")
 @click.option("--fuse", is_flag=True,
               help="The probes are frames of one person: answer once, from their quality-"
                    "weighted mean identity.")
@@ -662,10 +660,11 @@ def identify(probes, db_path, model_path, intrinsics, method, components, near, 
 
     Each probe is fitted with the gallery's settings; its identity (the gallery's: the
     identity surface of the face above the mouth, or the shape coefficients; never the pose or
-    the expression) is classified, and the best match is accepted only when the probe lies
-    within the calibrated distance of that person's enrolled fits (open set: a stranger is
-    answered "unknown"). One line per probe: the person (or unknown), the distance and its
-    limit, the runner-up. A probe without a plausible face answers "no face", never a person;
+    the expression) is classified, and the best match is accepted only when the evidence for
+    that person (near their enrolled fits, and unusual enough for anyone else) reaches the
+    calibrated limit (open set: a stranger is answered "unknown"). One line per probe: the
+    person (or unknown), the evidence and its limit, the distance to the person's enrolled
+    fits (in within-person standard deviations), the runner-up. A probe without a plausible face answers "no face", never a person;
     one that cannot be read is reported. The gallery is only read (a trained identifier is
     cached in it when the file is writable; a read-only gallery works as well).
 
@@ -707,8 +706,8 @@ def identify(probes, db_path, model_path, intrinsics, method, components, near, 
             m = answer.match
             who = printable(m.person) if m.person else f"unknown (best match {printable(m.best)})"
             runner = f", runner-up {printable(m.runner_up)}" if m.runner_up else ""
-            click.echo(f"{answer.scan}: {who} (distance {m.distance:.2f}, limit {m.threshold:.2f}"
-                       f"{runner})")
+            click.echo(f"{answer.scan}: {who} (evidence {m.evidence:+.1f}, limit {m.threshold:+.1f}; "
+                       f"distance {m.distance:.2f}{runner})")
     readable = [a.to_dict() for a in answers if a.status != "error"]
     if json_path:
         if to_stdout:
@@ -793,7 +792,8 @@ def gallery_remove(person, db_path):
 @click.argument("output", type=click.Path(dir_okay=False, path_type=Path))
 @_db_option
 def gallery_export(output, db_path):
-    """Write every enrolled scan as a CSV row: person, file, quality, pose, coefficients a1..aN."""
+    """Write every enrolled scan as a CSV row: person, file, quality, pose, coefficients a1..aN,
+    expression e1..eM and identity surface s1..sC."""
     from .outputs import TABLE, OutputPlan
 
     outputs = OutputPlan(output=(output, TABLE))
@@ -864,9 +864,16 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
     outputs = OutputPlan(plot=(plot, FIGURE), fits=(None if reuse else fits_path, TABLE),
                          summary=(f"{csv_prefix}_summary.csv" if csv_prefix else None, TABLE),
                          scores=(f"{csv_prefix}_scores.csv" if csv_prefix else None, TABLE))
+    from .models import load_model
+
     settings = _fit_settings(method, components, seed)
+    model = load_model(model_path or "default")  # its population covariance goes to the gate
     if reuse:
         fits = read_fit_table(fits_path)
+        printed = set(fits.model_fingerprint[fits.status == "ok"].astype(str)) if "model_fingerprint" in fits else set()
+        if printed - {model.fingerprint}:
+            raise PointfaceError(f"{fits_path}: fitted with another model ({', '.join(sorted(printed))}) "
+                                 f"than {model_path or 'default'} ({model.fingerprint}); pass its --model")
     else:
         pairs = person_frames(folder) if folder else None
         bar = _bar(len(pairs) if pairs else people * scans, "fit", quiet)
@@ -875,14 +882,12 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
                 fits = fit_dataset(pairs, model_path or "default", settings, intrinsics_spec=intrinsics,
                                    workers=workers, on_done=(lambda _: bar.update(1)) if bar else None)
             else:
-                from .models import load_model
-
-                fits = fit_people(load_model(model_path), people, scans, settings, seed=seed,
+                fits = fit_people(model, people, scans, settings, seed=seed,
                                   hair_mm=hair_mm, progress=bar.update if bar else None)
         finally:
             if bar:
                 bar.close()
-    summary, scores = open_set_protocol(fits, enrolled=enrolled, identity=identity)
+    summary, scores = open_set_protocol(fits, enrolled=enrolled, identity=identity, model=model)
     if summary.empty:
         raise PointfaceError("no person has a well-fitted frame to enrol; nothing to evaluate")
     if as_json:

@@ -89,11 +89,12 @@ FPIRS = (0.01, 0.05, 0.1)
 
 
 def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: float = 0.05,
-                      quality_weights: bool = True, identity: str = "surface"):
+                      quality_weights: bool = True, identity: str = "surface", model=None):
     """The thesis's protocol with every person in turn as the stranger.
 
     `fits` is a fit table (dataset.py: person, status, quality, and s1..sC or a1..aN in frame
-    order); `identity` says which of them is compared (recognition/identity.py). For each
+    order); `identity` says which of them is compared (recognition/identity.py); `model`, the
+    fitted model, gives the gate its population covariance (needed for "surface"). For each
     fold one person is held out; the first `enrolled` well-fitted frames of every other person are
     enrolled, their remaining frames are probes, and all the held-out person's frames are
     strangers who should be rejected. Frames whose fit failed are never enrolled; as probes they
@@ -102,15 +103,15 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
     Returns (summary, scores): per classifier, over all folds, the rank-1 rate of the known
     probes, the share of them falsely rejected by the calibrated gate, the share of strangers
     rejected, the share of known probes both accepted and right (open-set accuracy), DIR at a few
-    FPIR, and the probes answered "no face"; and one row per probe, fold and classifier (the gate
-    distance is the score: lower is more like the claimed person).
+    FPIR, and the probes answered "no face"; and one row per probe, fold and classifier (the gate's
+    evidence is the score: higher is more like the claimed person; the whitened distance too).
     """
     import pandas as pd
 
     from .dataset import coefficient_matrix
     from .errors import InputError
     from .recognition import CLASSIFIERS
-    from .recognition.identity import TABLE_PREFIX
+    from .recognition.identity import TABLE_PREFIX, population_covariance
     from .recognition.openset import Identifier
 
     names = classifiers or list(CLASSIFIERS)
@@ -124,6 +125,7 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
                          f"table written before pointface fitted it?): fit the scans again, or "
                          f"compare the coefficients")
     weights = fits.quality.to_numpy(float) if quality_weights else np.ones(len(fits))
+    population = population_covariance(identity, X.shape[1], model)
     ok_rank = fits[ok].groupby("person").cumcount().reindex(fits.index)  # frames are in order
     enrol_mask = ok & (ok_rank.to_numpy() < enrolled)
     people = sorted(fits.person.unique())
@@ -135,14 +137,16 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
         if not train.any() or not probes.any():
             continue
         for name in names:
-            ident = Identifier(name, target_frr).fit(X[train], fits.person[train], weights[train])
+            ident = Identifier(name, target_frr, population).fit(X[train], fits.person[train],
+                                                                 weights[train])
             matches = ident.identify(X[probes])
             for i, m in zip(np.flatnonzero(probes), matches):
                 truth = fits.person.iloc[i]
                 score_rows.append({"classifier": name, "stranger": stranger, "scan": fits.scan.iloc[i],
                                    "truth": truth, "enrolled": truth != stranger,
                                    "best": m.best, "correct": m.best == truth, "distance": m.distance,
-                                   "threshold": m.threshold, "accepted": m.person is not None})
+                                   "evidence": m.evidence, "threshold": m.threshold,
+                                   "accepted": m.person is not None})
     scores = pd.DataFrame(score_rows)
     failed = fits[~ok]
     summary = []
@@ -156,7 +160,7 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
                "open_set_accuracy": (known.correct & known.accepted).mean()}
         for fpir in FPIRS:
             row[f"dir_at_fpir_{fpir:g}"] = detection_identification_rate(
-                -known.distance.to_numpy(), known.correct.to_numpy(), -strangers.distance.to_numpy(), fpir)
+                known.evidence.to_numpy(), known.correct.to_numpy(), strangers.evidence.to_numpy(), fpir)
         row["no_face_frames"] = len(failed)
         summary.append(row)
     return pd.DataFrame(summary), scores

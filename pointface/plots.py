@@ -58,7 +58,7 @@ def fit_figure(scan_mm: np.ndarray, model_mm: np.ndarray, path=None, *, title: s
 def recognition_figure(scores, classifier: str = "whitened", path=None, *, axes=None):
     """Confusion matrix of one classifier's known probes, and the open-set DET curve of every
     classifier: known probes missed (not identified, or rejected) against strangers accepted,
-    as the gate's distance threshold is swept. `scores` as `evaluation.open_set_protocol` returns."""
+    as the gate's evidence threshold is swept. `scores` as `evaluation.open_set_protocol` returns."""
     import numpy as np
 
     if axes is None:
@@ -86,15 +86,15 @@ def recognition_figure(scores, classifier: str = "whitened", path=None, *, axes=
         known, strangers = group[group.enrolled], group[~group.enrolled]
         if not len(known) or not len(strangers):
             continue
-        limits = np.concatenate([[-np.inf], np.sort(group.distance.unique()), [np.inf]])
-        fpir = [np.mean(strangers.distance <= t) for t in limits]
-        fnir = [1 - np.mean(known.correct & (known.distance <= t)) for t in limits]
+        limits = np.concatenate([[-np.inf], np.sort(group.evidence.unique()), [np.inf]])
+        fpir = [np.mean(strangers.evidence >= t) for t in limits]
+        fnir = [1 - np.mean(known.correct & (known.evidence >= t)) for t in limits]
         ax2.plot(fpir, fnir, label=name)
     ax2.set_xlabel("false positive identification rate (strangers accepted)")
     ax2.set_ylabel("false negative identification rate (known probes missed)")
     ax2.set_xlim(0, 1)
     ax2.set_ylim(0, 1)
-    ax2.set_title("open-set DET (gate distance swept)")
+    ax2.set_title("open-set DET (gate evidence swept)")
     ax2.legend(fontsize=8)
     ax2.grid(alpha=0.3)
     if path is not None:

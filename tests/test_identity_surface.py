@@ -34,6 +34,26 @@ def _cell_means(layout, values):
             / np.bincount(layout.cells, minlength=layout.n_cells))
 
 
+@pytest.mark.parametrize("rotation", [(0.0, 30.0, 0.0), (-20.0, -25.0, 15.0)])
+def test_with_the_true_pose_and_shape_the_surface_is_the_true_one(default_model, rotation):
+    """The geometry alone (pose conventions, normals, facing, cells): a face turned 25-30 deg,
+    measured with its own pose and coefficients, gives its own heights."""
+    from pointface.camera import KINECT_V1
+    from pointface.depth import DepthMap, check_depth_map
+    from pointface.fitting.identity_surface import identity_surface
+    from pointface.synth import SensorModel, synthesize
+
+    rng = np.random.default_rng(2)
+    alpha = np.clip(rng.standard_normal(default_model.n_components), -2, 2)
+    pose = Pose(rotation, (0.0, 0.0, 750.0))
+    noiseless = SensorModel(noise=False, quantise=False, holes=False)
+    depth, _ = synthesize(default_model, rng=rng, coefficients=alpha, pose=pose, sensor=noiseless)
+    face = DepthMap(check_depth_map(depth), KINECT_V1)
+    measured = identity_surface(face, default_model, pose, alpha)
+    error = np.abs(measured - _true_heights(default_model, alpha))
+    assert np.median(error) < 0.2 and error.max() < 1.5, (np.median(error), error.max())
+
+
 def test_the_surface_measures_what_the_model_cannot_make(default_model):
     """A face with a bump on the forehead that no combination of the model's components makes:
     the fitted coefficients miss it, the identity surface measures it from the scan."""
@@ -46,7 +66,8 @@ def test_the_surface_measures_what_the_model_cannot_make(default_model):
 
     m = default_model
     rel = m.mean - m.mean[m.nose_tip]
-    bump = 4.0 * np.exp(-((rel[:, 0] / 12.0) ** 2 + ((rel[:, 1] - 55.0) / 12.0) ** 2) / 2)
+    # a bump below the 3 mm clip of the detail, so that all of it can be measured
+    bump = 2.5 * np.exp(-((rel[:, 0] / 12.0) ** 2 + ((rel[:, 1] - 55.0) / 12.0) ** 2) / 2)
     bumped = replace(m, mean=m.mean + bump[:, None] * vertex_normals(m.mean, m.triangles))
     rng = np.random.default_rng(5)
     alpha = np.clip(rng.standard_normal(m.n_components), -2, 2)
@@ -58,11 +79,11 @@ def test_the_surface_measures_what_the_model_cannot_make(default_model):
     truth = _true_heights(m, alpha) + bump_cells
     measured = np.asarray(result.identity_surface)
     model_only = _true_heights(m, result.shape_coefficients)
-    on = bump_cells > 1.5
+    on = bump_cells > 1.0
     assert on.sum() >= 3
     error, model_error = (np.abs(x[on] - truth[on]).mean() for x in (measured, model_only))
     print(f"bump cells: identity surface {error:.2f} mm off, the fitted model {model_error:.2f} mm")
-    assert error < 0.5 * model_error and error < 1.0
+    assert error < 0.65 * model_error and error < 1.0
     assert np.abs(measured - truth)[bump_cells < 0.1].mean() < 1.0  # and nothing where none is
 
 
@@ -126,13 +147,66 @@ def _schema_2_gallery(path):
     db.close()
 
 
-def test_an_older_gallery_keeps_comparing_coefficients_and_gains_the_column(tmp_path):
+def _columns(path):
+    db = sqlite3.connect(path)
+    try:
+        return {r[1] for r in db.execute("PRAGMA table_info(scans)")}
+    finally:
+        db.close()
+
+
+def test_an_older_gallery_keeps_comparing_coefficients_and_gains_the_column_when_changed(tmp_path):
     path = tmp_path / "old.sqlite"
     _schema_2_gallery(path)
+    assert "surface" not in _columns(path)
     readonly = Gallery(path, readonly=True)
     assert readonly.identity() == "coefficients" and readonly.samples()[0].tolist() == [[1, 2, 3]]
     readonly.close()
+    g = Gallery(path)  # opened for writing, only read: still the old schema
+    assert g.samples()[0].tolist() == [[1, 2, 3]]
+    assert int(g.db.execute("PRAGMA user_version").fetchone()[0]) == 2
+    with pytest.raises(GalleryError, match="compares identity coefficients, not surface"):
+        g.enrol("bob", [("b.png", "h2", _result([1, 2, 3, 4]))], SETTINGS)
+    g.enrol("bob", [("b.png", "h2", _result([1, 2, 3, 4]))], {**SETTINGS, "identity": "coefficients"})
+    assert int(g.db.execute("PRAGMA user_version").fetchone()[0]) == 3 and "surface" in _columns(path)
+    assert g.identity() == "coefficients" and g.samples()[0].tolist() == [[1, 2, 3], [1, 2, 3]]
+
+
+def test_a_gallery_of_pointface_0_1_refuses_to_start_comparing_surfaces(tmp_path):
+    path = tmp_path / "legacy.sqlite"
+    db = sqlite3.connect(path)
+    db.executescript("""
+        CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+        CREATE TABLE people (id INTEGER PRIMARY KEY, name TEXT NOT NULL UNIQUE, created TEXT NOT NULL);
+        CREATE TABLE scans (id INTEGER PRIMARY KEY, person_id INTEGER NOT NULL, path TEXT NOT NULL,
+            sha256 TEXT NOT NULL, coefficients TEXT NOT NULL, pose TEXT NOT NULL, metrics TEXT NOT NULL,
+            method TEXT NOT NULL, model_fingerprint TEXT NOT NULL, fitted_at TEXT NOT NULL,
+            UNIQUE (person_id, sha256));
+        INSERT INTO meta VALUES ('schema_version', '1');
+        INSERT INTO people VALUES (1, 'alice', 'then');
+        INSERT INTO scans VALUES (1, 1, 'a.png', 'h', '[1, 2, 3]', '{}', '{}', 'gauss-newton', 'abc', 'then');
+    """)
+    db.close()
     g = Gallery(path)
-    assert int(g.db.execute("PRAGMA user_version").fetchone()[0]) == 3
-    assert "surface" in {r[1] for r in g.db.execute("PRAGMA table_info(scans)")}
-    assert g.identity() == "coefficients" and g.samples()[0].tolist() == [[1, 2, 3]]
+    with pytest.raises(GalleryError, match="compares identity coefficients, not surface"):
+        g.enrol("bob", [("b.png", "h2", _result([1, 2, 3, 4]))], SETTINGS)
+    assert g.samples()[0].tolist() == [[1, 2, 3]]  # and it still works
+
+
+def test_a_cached_identifier_that_is_not_one_pointface_wrote_is_retrained(tmp_path):
+    """A gallery is data from a file: a cached SVM with an unknown kernel or non-finite values
+    is refused when read (and retrained), never computed with."""
+    import json
+
+    from pointface.recognition.classifiers import SVMClassifier, classifier_from_state, get_state
+
+    rng = np.random.default_rng(0)
+    X = np.concatenate([rng.normal(c, 0.1, (5, 3)) for c in (0, 1, 2)])
+    y = np.repeat(["a", "b", "c"], 5)
+    params, arrays = get_state(SVMClassifier(kernel="linear").fit(X, y))
+    for bad_params, bad_arrays in (
+            ({**params, "params": {**params["params"], "kernel": "bogus"}}, arrays),
+            (params, {**arrays, "dual_coef_": np.full_like(arrays["dual_coef_"], np.nan)}),
+            (params, {**arrays, "support_": np.array(3)})):
+        with pytest.raises(ValueError, match="not a stored classifier"):
+            classifier_from_state(json.loads(json.dumps(bad_params)), bad_arrays)

@@ -8,7 +8,6 @@ _API = {
     "fitted_triangle_mesh": "fit", "QualityLimits": "quality", "FitProblem": "problem",
     "DEFAULT_METHOD": "result", "METHODS": "result", "SEARCH_METHODS": "result",
     "FitOptions": "result", "FitResult": "result", "default_components": "result",
-    "identity_surface": "identity_surface",
 }
 __all__ = sorted(_API)
 

@@ -25,16 +25,18 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..camera import backproject, project
+from ..camera import project
 from ..depth import DepthMap
 from ..mesh import VertexNormals
 from ..models import MorphableModel
 from ..pose import MODEL_TO_CAMERA, Pose
 
-CELL_MM = 10.0          # cell side: averages ~40 vertices, so Kinect noise (1-2 mm) drops to ~0.3
+# Bump when the definition below changes: a gallery records it and refuses surfaces of another.
+SURFACE_VERSION = 1
+CELL_MM = 10.0          # cell side: 28 vertices in the mean (median 16; a few edge cells hold 1-5)
 BELOW_NOSE_MM = 15.0    # cells start this far under the nose tip: the mouth is left out
 MAX_GAP_MM = 10.0       # along the camera ray: farther, the pixel is something else (hair, a hand)
-MIN_FACING = 0.2        # a vertex whose normal turns further from the camera is not seen
+MIN_FACING = 0.2        # a vertex whose normal turns further from its view ray is not seen
 # The detail counts up to this far off the fitted face: what a person's face has beyond the
 # model's span is a few mm, a fringe, glasses or a hand is more. Measured (9 simulated people in
 # hard scenes, 20 components): unclipped, 46 % of strangers' scans were rejected, clipped at 3 mm
@@ -69,18 +71,19 @@ def surface_layout(model: MorphableModel) -> SurfaceLayout:
                          mean=model.mean[use], mean_normals=normals(model.mean)[use], normals=normals)
 
 
-def identity_surface(face: DepthMap, model: MorphableModel, pose: Pose, alpha, beta=()) -> np.ndarray:
+def identity_surface(face: DepthMap, model: MorphableModel, pose: Pose, alpha, beta=None) -> np.ndarray:
     """(n_cells,) mm: the measured face's height over the mean face per cell (see the module)."""
     layout = surface_layout(model)
     idx = layout.vertices
     alpha = np.asarray(alpha, float)
-    beta = np.asarray(beta, float)
+    beta = np.zeros(0) if beta is None else np.asarray(beta, float)
     neutral = model.instance(alpha, vertices=idx)
     fitted_all = model.instance(alpha, beta if len(beta) else None)
     fitted = fitted_all[idx]
     n = layout.normals(fitted_all)[idx]
     camera = pose.apply(fitted)
-    facing = (n @ (pose.rotation @ MODEL_TO_CAMERA).T)[:, 2] < -MIN_FACING  # toward the camera
+    rays = camera / np.maximum(np.linalg.norm(camera, axis=1, keepdims=True), 1e-9)
+    facing = np.sum((n @ (pose.rotation @ MODEL_TO_CAMERA).T) * rays, axis=1) < -MIN_FACING
     k = face.intrinsics
     h, w = face.shape
     in_front = camera[:, 2] > 0
@@ -90,7 +93,8 @@ def identity_surface(face: DepthMap, model: MorphableModel, pose: Pose, alpha, b
     z = np.zeros(len(idx))
     z[inside] = face.depth_mm[uv[inside, 1], uv[inside, 0]]
     seen = inside & facing & (z > 0) & (np.abs(z - camera[:, 2]) < MAX_GAP_MM)
-    observed = backproject(k, uv[:, 0], uv[:, 1], z)
+    # the scan's depth along the vertex's own ray (the pixel centre is up to half a pixel aside)
+    observed = camera * (z / np.where(in_front, camera[:, 2], 1.0))[:, None]
     in_model = np.linalg.solve(pose.linear, (observed - np.asarray(pose.translation_mm)).T).T
     detail = np.where(seen, np.clip(np.sum(n * (in_model - fitted), axis=1), -MAX_DETAIL_MM,
                                     MAX_DETAIL_MM), 0.0)
@@ -99,3 +103,17 @@ def identity_surface(face: DepthMap, model: MorphableModel, pose: Pose, alpha, b
     sums = np.bincount(layout.cells, weights=height, minlength=layout.n_cells)
     counts = np.bincount(layout.cells, minlength=layout.n_cells)
     return sums / np.maximum(counts, 1)
+
+
+def surface_population_covariance(model: MorphableModel) -> np.ndarray:
+    """(n_cells, n_cells) mm^2: the covariance of identity surfaces over the model's population
+    (every component N(0, 1)): the surface is linear in the coefficients, so it is H H^T with H
+    the cells' heights per component at one sigma. Recognition's gate weighs how unusual a face
+    is for the population by it (recognition/openset.py)."""
+    layout = surface_layout(model)
+    block = model.component_block(model.n_components, layout.vertices) * model.sigma
+    per_vertex = np.einsum("mi,mik->mk", layout.mean_normals, block)
+    counts = np.bincount(layout.cells, minlength=layout.n_cells)
+    heights = np.stack([np.bincount(layout.cells, per_vertex[:, j], layout.n_cells)
+                        for j in range(per_vertex.shape[1])], axis=1) / counts[:, None]
+    return heights @ heights.T

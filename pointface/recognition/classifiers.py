@@ -1,8 +1,9 @@
-"""The thesis's classifiers as scikit-learn estimators over identity coefficients (in sigmas).
+"""The thesis's classifiers as scikit-learn estimators over identity vectors (shape coefficients
+in sigmas, or identity surfaces in mm: recognition/identity.py).
 
 - MinimumDistanceClassifier: nearest person mean (thesis 6.2.3 / 7.1).
 - WeightedDistanceClassifier: the modified distance of thesis eq. 7.1, each coefficient weighted;
-  weights "model" (1/variance of the model = 1, the coefficients being in sigmas) or "learned"
+  weights "model" (1: the model's own variance, for coefficients in sigmas) or "learned"
   (1 / pooled within-person variance from the enrolment).
 - WhitenedDistanceClassifier: nearest person mean in the space whitened by the pooled
   within-person covariance (shrunk towards a multiple of the identity so that a handful of scans
@@ -123,7 +124,7 @@ class _CentroidClassifier(ClassifierMixin, BaseEstimator):
 
 
 class MinimumDistanceClassifier(_CentroidClassifier):
-    """Nearest person mean in Euclidean distance (coefficients are in sigmas already)."""
+    """Nearest person mean in Euclidean distance (of coefficients in sigmas, or surfaces in mm)."""
 
     def __init__(self):
         pass
@@ -274,7 +275,8 @@ _TYPES = {cls.__name__: cls for cls in (MinimumDistanceClassifier, WeightedDista
 
 
 def classifier_from_state(params: dict, arrays: dict):
-    """The classifier `get_state` described. ValueError when the state is not one it wrote."""
+    """The classifier `get_state` described. ValueError when the state is not one it wrote (a
+    gallery's cache is data from a file: it is checked before anything is computed with it)."""
     try:
         cls = _TYPES[params["type"]]
         clf = cls(**params["params"])
@@ -282,19 +284,32 @@ def classifier_from_state(params: dict, arrays: dict):
         clf.n_features_in_ = int(params["n_features_in"])
         if cls is SVMClassifier:
             clf.gamma_ = float(params["gamma"])
+            if clf.kernel not in KERNELS or not (np.isfinite(clf.gamma_) and clf.gamma_ > 0
+                                                 and np.isfinite(float(clf.C)) and clf.C > 0):
+                raise ValueError("SVM parameters out of range")
+        elif cls is WeightedDistanceClassifier and clf.weights not in ("learned", "model"):
+            raise ValueError("unknown weights")
         for name in cls._state_arrays:
             integer = name in ("offsets_", "support_")
-            setattr(clf, name, np.asarray(arrays[name], dtype=np.int64 if integer else float))
-    except (KeyError, TypeError, ValueError) as exc:
+            value = np.asarray(arrays[name], dtype=np.int64 if integer else float)
+            if not integer and not np.all(np.isfinite(value)):
+                raise ValueError(f"{name} holds values that are not finite")
+            setattr(clf, name, value)
+        n, k = len(clf.classes_), clf.n_features_in_
+        if cls is not SVMClassifier:
+            shapes_ok = (clf.centroids_.shape == (n, k) and clf.transform_.shape == (k, k)
+                         and clf.counts_.shape == (n,))
+        else:
+            m = len(clf.samples_) if clf.samples_.ndim == 2 else -1
+            shapes_ok = (clf.samples_.ndim == 2 and clf.samples_.shape[1] == k
+                         and clf.support_.ndim == 1 and clf.offsets_.shape == (n + 1,)
+                         and clf.intercept_.shape == (n,) and clf.dual_coef_.shape == clf.support_.shape
+                         and clf.offsets_[0] == 0 and clf.offsets_[-1] == len(clf.support_)
+                         and bool(np.all(np.diff(clf.offsets_) >= 0))
+                         and (len(clf.support_) == 0
+                              or (0 <= clf.support_.min() and clf.support_.max() < m)))
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
         raise ValueError(f"not a stored classifier ({exc})") from None
-    n, k = len(clf.classes_), clf.n_features_in_
-    shapes_ok = (clf.centroids_.shape == (n, k) and clf.transform_.shape == (k, k)
-                 and clf.counts_.shape == (n,)) if cls is not SVMClassifier else (
-        clf.samples_.ndim == 2 and clf.samples_.shape[1] == k and clf.offsets_.shape == (n + 1,)
-        and clf.intercept_.shape == (n,) and clf.dual_coef_.shape == clf.support_.shape == (len(clf.support_),)
-        and clf.offsets_[0] == 0 and clf.offsets_[-1] == len(clf.support_)
-        and bool(np.all(np.diff(clf.offsets_) >= 0))
-        and (len(clf.support_) == 0 or (0 <= clf.support_.min() and clf.support_.max() < len(clf.samples_))))
     if not shapes_ok:
         raise ValueError("not a stored classifier (array shapes do not match)")
     return clf

@@ -10,10 +10,11 @@ place, so two processes creating it at once both end up with the same, complete 
 Writes are transactions (a failed enrolment leaves the gallery as it was). Every enrol and
 remove bumps a generation counter in the same transaction and clears the cached identifiers;
 a cached identifier is used only when its key (generation, classifier, target false-rejection
-rate, format version) matches. Reading commands open the file read-only and work on galleries
-the user cannot write (they then train in memory). The gallery records the fitting settings of
-its first enrolment (model fingerprint, method, components, band, intrinsics source); fits made
-otherwise are refused, each mismatch one line.
+rate, format version) matches. Reading commands work on galleries the user cannot write (they
+then train in memory) and never change the schema: an older gallery gains its new columns on
+its first enrol or remove. The gallery records the fitting settings of its first enrolment
+(model fingerprint, method, components, band, intrinsics source, identity and the identity
+surface's version); fits made otherwise are refused, each mismatch one line.
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ from ..errors import GalleryError
 
 APPLICATION_ID = 0x50744663  # "PtFc"
 SCHEMA_VERSION = 3  # 3: scans hold the identity surface (older galleries gain the column)
-IDENTIFIER_FORMAT = 2  # bump when the stored identifier's layout changes: old caches retrain
+IDENTIFIER_FORMAT = 3  # bump when the stored identifier's layout changes: old caches retrain
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS people (
@@ -51,7 +52,7 @@ CREATE TABLE IF NOT EXISTS identifiers (
 """
 # The settings a gallery records at its first enrolment and checks every later fit against.
 SETTING_KEYS = ("model_path", "model_fingerprint", "method", "components", "band", "intrinsics",
-                "model_landmarks", "identity")
+                "model_landmarks", "identity", "surface_version")
 # Added to `scans` after the first layout: (name, declaration); a gallery opened for writing
 # gains those it lacks, one opened read-only reads them as empty.
 ADDED_COLUMNS = (("expression", "TEXT NOT NULL DEFAULT '[]'"),
@@ -159,9 +160,6 @@ class Gallery:
                 self._migrate_legacy()
             self._legacy = kind == "legacy" and readonly
             version = self._user_version()
-            if kind == "pointface" and version < SCHEMA_VERSION and not readonly:
-                self._upgrade()
-                version = self._user_version()
             self._columns = {r[1] for r in self.db.execute("PRAGMA table_info(scans)")}
         except sqlite3.DatabaseError as exc:
             raise GalleryError(f"{self.path}: not a usable pointface gallery ({exc})") from None
@@ -245,12 +243,19 @@ class Gallery:
                 self.db.execute(f"ALTER TABLE scans ADD COLUMN {name} {spec}")
 
     def _upgrade(self):
-        """An older pointface gallery opened for writing: the columns it lacks (its fits keep
-        their values; a scan without an identity surface has '[]')."""
-        with self._transaction():
-            self._add_columns()
-            self._set_meta("schema_version", str(SCHEMA_VERSION))
-            self.db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+        """Before the first change of an older pointface gallery (never on reading, so that the
+        pointface that made it can still read it): the columns it lacks (its fits keep their
+        values; a scan without an identity surface has '[]')."""
+        if self._user_version() >= SCHEMA_VERSION:
+            return
+        try:
+            with self._transaction():
+                self._add_columns()
+                self._set_meta("schema_version", str(SCHEMA_VERSION))
+                self.db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+        except sqlite3.DatabaseError as exc:
+            raise GalleryError(f"{self.path}: could not write the gallery ({exc})") from None
+        self._columns = {r[1] for r in self.db.execute("PRAGMA table_info(scans)")}
 
     def _user_version(self) -> int:
         if getattr(self, "_legacy", False):
@@ -321,6 +326,11 @@ class Gallery:
     def check_settings(self, settings: dict):
         """GalleryError (one line) unless fits made with `settings` compare with the stored ones."""
         stored = self.settings()
+        enrolled = bool(stored) or self._read("SELECT 1 FROM scans LIMIT 1").fetchone() is not None
+        if enrolled and settings.get("identity") and settings["identity"] != self.identity():
+            # also for galleries whose settings predate the identity (they compare coefficients)
+            raise GalleryError(f"{self.path}: the gallery compares identity {self.identity()}, not "
+                               f"{settings['identity']}; leave --identity out to use the gallery's")
         if not stored:
             return
         if stored["model_fingerprint"] != settings.get("model_fingerprint"):
@@ -331,7 +341,7 @@ class Gallery:
                                f"({settings.get('model_fingerprint')}); pass --model "
                                f"{stored['model_path']}{hint}")
         for key, option in (("method", "--method"), ("components", "--components"),
-                            ("identity", "--identity"),
+                            ("surface_version", "the pointface version that enrolled them"),
                             ("band", "--band/--near/--far"), ("intrinsics", "--intrinsics"),
                             ("model_landmarks", "--model-landmarks")):
             if key in stored and key in settings and stored[key] != settings[key]:
@@ -348,6 +358,7 @@ class Gallery:
 
         if not person or not person.strip():
             raise GalleryError("a person needs a non-empty name")
+        self._upgrade()
         now = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
         added, duplicates = 0, []
         try:
@@ -396,6 +407,7 @@ class Gallery:
                           "WHERE name = ? AND sha256 = ?", (person, sha)).fetchone() is not None
 
     def remove(self, person: str) -> int:
+        self._upgrade()
         try:
             with self._transaction():
                 row = self.db.execute("SELECT id FROM people WHERE name = ?", (person,)).fetchone()
@@ -487,9 +499,11 @@ class Gallery:
                 np.array([r["quality"] for r in rows], float))
 
     # ---- the trained identifier, cached as plain data -------------------------------------------
-    def identifier(self, classifier: str, target_frr: float):
+    def identifier(self, classifier: str, target_frr: float, model=None):
         """The open-set Identifier for the current content, trained and calibrated when the cache
-        does not hold one for exactly this content (and stored, unless read-only)."""
+        does not hold one for exactly this content (and stored, unless read-only). Training a
+        gallery of identity surfaces needs its model (for the population covariance of the
+        gate): `model`, else the gallery's own model file, loaded and checked by fingerprint."""
         import sklearn
 
         from .. import __version__
@@ -508,7 +522,8 @@ class Gallery:
                 except Exception:  # noqa: BLE001 - whatever is wrong with it, retraining is safe
                     pass  # a damaged cache is retrained, never a dead end
         X, y, w = self.samples()
-        identifier = Identifier(classifier, target_frr).fit(X, y, sample_weight=w)
+        identifier = Identifier(classifier, target_frr,
+                                self._population_covariance(X.shape[1], model)).fit(X, y, sample_weight=w)
         if not self.readonly:
             params, arrays = identifier.get_state()
             buffer = io.BytesIO()
@@ -522,6 +537,29 @@ class Gallery:
             except sqlite3.DatabaseError:
                 pass  # could not cache (e.g. the file is read-only): the identifier still works
         return identifier
+
+
+    def _population_covariance(self, k: int, model):
+        from .identity import population_covariance
+
+        identity = self.identity()
+        if identity == "surface" and model is None:
+            from ..errors import PointfaceError
+            from ..models import load_model
+
+            settings = self.settings()
+            try:
+                model = load_model(settings["model_path"])
+            except PointfaceError as exc:
+                raise GalleryError(f"{self.path}: cannot train its identifier without its model "
+                                   f"({exc})") from None
+            if model.fingerprint != settings.get("model_fingerprint"):
+                raise GalleryError(f"{self.path}: {settings['model_path']} is not the model the "
+                                   "gallery was fitted with (its fingerprint differs)")
+        try:
+            return population_covariance(identity, k, model)
+        except ValueError as exc:
+            raise GalleryError(f"{self.path}: {exc}") from None
 
 
 def result_json(value) -> str:

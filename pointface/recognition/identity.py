@@ -25,3 +25,19 @@ def identity_vector(result, identity: str) -> np.ndarray:
         raise ValueError(f"identity must be one of {', '.join(IDENTITIES)}, got {identity!r}")
     values = result.identity_surface if identity == "surface" else result.shape_coefficients
     return np.asarray(values, float)
+
+
+def population_covariance(identity: str, k: int, model=None) -> np.ndarray:
+    """The covariance of identities in the population, for the open-set gate: the identity
+    matrix for coefficients (they are in sigmas), the model's surface covariance for identity
+    surfaces (which needs the model)."""
+    if identity == "coefficients":
+        return np.eye(k)
+    if model is None:
+        raise ValueError("the population covariance of identity surfaces needs the model")
+    from ..fitting.identity_surface import surface_population_covariance
+
+    cov = surface_population_covariance(model)
+    if cov.shape != (k, k):
+        raise ValueError(f"the model's identity surface has {len(cov)} cells, not {k}")
+    return cov

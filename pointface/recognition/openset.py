@@ -1,13 +1,27 @@
 """Open-set identification: a classifier names the most similar enrolled person, a gate accepts
 or rejects that claim.
 
-The gate is the same for every classifier, so that their answers are comparable: the probe's
-distance to the claimed person's mean in the space whitened by the pooled within-person
-covariance (WhitenedDistanceClassifier), in within-person standard deviations per coefficient
-and corrected for the uncertainty of a mean of few scans. A scan of the person lands near 1 in
-that unit whoever the person is and however many people are enrolled (one included); a stranger
-lands farther. The threshold is the (1 - target_frr) quantile of the enrolled scans' own
-leave-one-out distances, so that about `target_frr` of genuine probes are rejected.
+The gate is the same for every classifier, so that their answers are comparable. It weighs the
+evidence that the probe x is the claimed person c rather than anyone at all, as a log-likelihood
+ratio (a two-covariance model, as in PLDA):
+
+    evidence = log N(x; mean_c, W (1 + 1/n_c)) - log N(x; population mean, B + W)
+
+W is the pooled within-person covariance of the enrolled scans (Ledoit-Wolf shrunk, so that a
+handful of scans is enough), n_c the effective number of c's scans, and B the covariance of
+identities in the population: the model's own (the identity matrix for shape coefficients in
+sigmas; for identity surfaces the surface covariance the model's components make). A probe
+that is near c but ordinary for anyone scores less than one near c and unusual for the
+population. The threshold is the `target_frr` quantile of the enrolled scans' own leave-one-out
+evidence, so that about `target_frr` of genuine probes are rejected; with fewer than
+MIN_GENUINE_FOR_QUANTILE of them it is no higher than 0 (as likely c as anyone).
+
+Measured on kinect2-faces (identity surfaces, BENCHMARKS.md): against the whitened distance to
+the claimed person alone, detection at 5 % false acceptance (DIR) 51.6 -> 63.5 %; on simulated
+people in hard scenes 86.5 -> 92.9 %.
+
+The whitened distance to the claimed person (in within-person standard deviations per value) is
+still reported with every answer.
 """
 from __future__ import annotations
 
@@ -19,8 +33,8 @@ from .classifiers import (WhitenedDistanceClassifier, classifier_from_state, get
                           make_classifier)
 
 DEFAULT_FRR = 0.05
-# With fewer genuine leave-one-out distances than this the quantile is a guess: the threshold
-# is then no lower than the chi distribution's quantile for the same false-rejection rate.
+# With fewer genuine leave-one-out scores than this the quantile is a guess: the threshold is
+# then no higher than 0 nor than the lowest of them.
 MIN_GENUINE_FOR_QUANTILE = 20
 MAX_GENUINE = 2000  # leave-one-out on a seeded sample beyond this: calibration stays quick
 
@@ -30,36 +44,59 @@ class Match:
     person: str | None       # None: unknown (rejected by the gate)
     best: str                # the classifier's most similar enrolled person, even when rejected
     score: float             # the classifier's score for `best` (higher is more similar)
-    distance: float          # the gate: distance to `best`'s mean, within-person sigmas
-    threshold: float         # the gate's limit for this answer
+    distance: float          # distance to `best`'s mean, within-person sigmas (reported)
+    evidence: float          # the gate: log-likelihood ratio of `best` against anyone
+    threshold: float         # the gate's limit for `evidence` in this answer
     runner_up: str | None
     runner_up_score: float | None
 
     def to_dict(self) -> dict:
         return {"person": self.person, "best_match": self.best, "score": self.score,
-                "distance": self.distance, "threshold": self.threshold,
+                "distance": self.distance, "evidence": self.evidence,
+                "threshold": self.threshold,
                 "runner_up": self.runner_up, "runner_up_score": self.runner_up_score}
 
 
 class Identifier:
-    """Open-set identification over identity coefficients.
+    """Open-set identification over identity vectors (coefficients or identity surfaces).
 
     classifier : a name from CLASSIFIERS; it decides who is most similar
     target_frr : share of genuine probes the calibrated gate may reject
+    population_covariance : (k, k) covariance of identities in the population (B above); None:
+        the identity matrix, right for shape coefficients in sigmas
+        (`identity.population_covariance` gives it for a model and identity)
     """
 
-    def __init__(self, classifier: str = "whitened", target_frr: float = DEFAULT_FRR):
+    def __init__(self, classifier: str = "whitened", target_frr: float = DEFAULT_FRR,
+                 population_covariance=None):
         self.classifier = classifier
         self.target_frr = target_frr
+        self.population_covariance = population_covariance
 
     def fit(self, X, y, sample_weight=None) -> "Identifier":
         X = np.asarray(X, float)
         y = np.asarray(y).astype(str)
+        k = X.shape[1]
+        population = (np.eye(k) if self.population_covariance is None
+                      else np.asarray(self.population_covariance, float))
+        if population.shape != (k, k) or not np.all(np.isfinite(population)):
+            raise ValueError(f"population_covariance must be a finite ({k}, {k}) matrix")
         self.classifier_ = make_classifier(self.classifier).fit(X, y, sample_weight=sample_weight)
         self.gate_ = WhitenedDistanceClassifier().fit(X, y, sample_weight=sample_weight)
-        self.genuine_ = _genuine_distances(self.gate_, X, y, sample_weight)
-        self.threshold_ = calibrated_threshold(self.genuine_, X.shape[1], self.target_frr)
+        w = np.ones(len(X)) if sample_weight is None else np.asarray(sample_weight, float)
+        self.population_ = population
+        self.population_mean_ = np.average(X[w > 0], axis=0, weights=w[w > 0])
+        self.within_, self.genuine_ = _genuine_evidence(X, y, w, population, self.population_mean_)
+        self.threshold_ = calibrated_threshold(self.genuine_, self.target_frr)
+        self._prepare()
         return self
+
+    def _prepare(self):
+        """The factorisations every probe needs, once."""
+        self._within_logdet = np.linalg.slogdet(self.within_)[1]
+        total = self.population_ + self.within_
+        self._total_logdet = np.linalg.slogdet(total)[1]
+        self._total_inverse = np.linalg.inv(total)
 
     @property
     def classes_(self):
@@ -70,24 +107,40 @@ class Identifier:
         return int(self.classifier_.n_features_in_)
 
     def gate_distances(self, X) -> np.ndarray:
-        """(n, n_classes): the gate's distance of each row to each person."""
+        """(n, n_classes): each row's whitened distance to each person, corrected for the size
+        of the person's mean (within-person sigmas per value)."""
         return self.gate_.distances(np.atleast_2d(X)) / np.sqrt(1 + 1 / self.gate_.counts_)
 
+    def evidence(self, X) -> np.ndarray:
+        """(n, n_classes): the gate's log-likelihood ratio of each row being each person rather
+        than anyone (higher: more evidence for the person)."""
+        X = np.atleast_2d(np.asarray(X, float))
+        k = X.shape[1]
+        inflation = 1 + 1 / self.gate_.counts_
+        person = -0.5 * (k * np.log(inflation) + self._within_logdet
+                         + k * self.gate_distances(X) ** 2)
+        offset = X - self.population_mean_
+        anyone = -0.5 * (self._total_logdet
+                         + np.einsum("ij,jk,ik->i", offset, self._total_inverse, offset))
+        return person - anyone[:, None]
+
     def identify(self, X, threshold: float | None = None) -> list[Match]:
-        """The answer for each row of X: the best match, or unknown beyond the threshold."""
+        """The answer for each row of X: the best match, or unknown when the evidence for it is
+        below the threshold."""
         X = np.atleast_2d(np.asarray(X, float))
         limit = self.threshold_ if threshold is None else float(threshold)
         scores = self.classifier_.class_scores(X)
-        gate = self.gate_distances(X)
+        distances, evidence = self.gate_distances(X), self.evidence(X)
         index = {c: i for i, c in enumerate(self.gate_.classes_)}
         out = []
-        for row, distances in zip(scores, gate):
+        for row, distance_row, evidence_row in zip(scores, distances, evidence):
             order = np.argsort(row)[::-1]
             best = str(self.classes_[order[0]])
-            distance = float(distances[index[best]])
+            j = index[best]
             runner = order[1] if len(order) > 1 else None
-            out.append(Match(person=best if distance <= limit else None, best=best,
-                             score=float(row[order[0]]), distance=distance, threshold=limit,
+            out.append(Match(person=best if evidence_row[j] >= limit else None, best=best,
+                             score=float(row[order[0]]), distance=float(distance_row[j]),
+                             evidence=float(evidence_row[j]), threshold=limit,
                              runner_up=None if runner is None else str(self.classes_[runner]),
                              runner_up_score=None if runner is None else float(row[runner])))
         return out
@@ -108,7 +161,9 @@ class Identifier:
                   "threshold": self.threshold_, "classifier_state": clf_params,
                   "gate_state": gate_params}
         arrays = {**{f"classifier.{k}": v for k, v in clf_arrays.items()},
-                  **{f"gate.{k}": v for k, v in gate_arrays.items()}, "genuine": self.genuine_}
+                  **{f"gate.{k}": v for k, v in gate_arrays.items()}, "genuine": self.genuine_,
+                  "population": self.population_, "population_mean": self.population_mean_,
+                  "within": self.within_}
         return params, arrays
 
     @classmethod
@@ -120,27 +175,39 @@ class Identifier:
             pick = lambda prefix: {k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)}
             self.classifier_ = classifier_from_state(params["classifier_state"], pick("classifier."))
             self.gate_ = classifier_from_state(params["gate_state"], pick("gate."))
-        except (KeyError, TypeError, ValueError) as exc:
+            k = self.gate_.n_features_in_
+            self.population_ = np.asarray(arrays["population"], float)
+            self.population_mean_ = np.asarray(arrays["population_mean"], float)
+            self.within_ = np.asarray(arrays["within"], float)
+            if (self.population_.shape != (k, k) or self.within_.shape != (k, k)
+                    or self.population_mean_.shape != (k,)):
+                raise ValueError("array shapes do not match")
+            if not all(np.all(np.isfinite(a)) for a in (self.population_, self.within_,
+                                                        self.population_mean_, self.genuine_)):
+                raise ValueError("values that are not finite")
+            self.population_covariance = self.population_
+            self._prepare()
+        except (KeyError, TypeError, ValueError, np.linalg.LinAlgError) as exc:
             raise ValueError(f"not a stored identifier ({exc})") from None
         if list(self.gate_.classes_) != list(self.classifier_.classes_) or not np.isfinite(self.threshold_):
             raise ValueError("not a stored identifier (inconsistent)")
         return self
 
 
-def _genuine_distances(gate, X, y, sample_weight) -> np.ndarray:
-    """Each enrolled scan's gate distance to its own person's mean without it, with the
-    within-person covariance also estimated without it (an in-sample covariance would make these
-    distances smaller than a new probe's), corrected like a probe's for the size of that mean.
-    People with one scan have none. At most MAX_GENUINE scans, a seeded sample beyond."""
+def _genuine_evidence(X, y, w, population, population_mean) -> tuple[np.ndarray, np.ndarray]:
+    """The gate's within-person covariance W, and each enrolled scan's evidence for its own
+    person without it: the person's mean and W estimated without it (an in-sample covariance
+    would make a scan look closer to its person than a new probe is), corrected like a probe's
+    for the size of that mean. People with one scan have none. At most MAX_GENUINE scans, a
+    seeded sample beyond. The population mean keeps the scan (one of many)."""
     from .classifiers import pooled_scatter, shrunk_covariance
 
-    w = np.ones(len(X)) if sample_weight is None else np.asarray(sample_weight, float)
     keep = w > 0
     X, y, w = X[keep], np.asarray(y)[keep], w[keep]
     classes, codes = np.unique(y, return_inverse=True)
     scatter, dof, shrinkage, means = pooled_scatter(X, codes, w)
+    within = shrunk_covariance(scatter, dof, shrinkage)
     relative = w / w.mean()
-    k = X.shape[1]
     candidates = np.flatnonzero(np.bincount(codes)[codes] >= 2)
     if len(candidates) > MAX_GENUINE:
         candidates = np.sort(np.random.default_rng(0).choice(candidates, MAX_GENUINE, replace=False))
@@ -154,18 +221,19 @@ def _genuine_distances(gate, X, y, sample_weight) -> np.ndarray:
         cov = shrunk_covariance(without, dof - 1, shrinkage)
         offset = residual * total / (total - w[i])  # x_i minus the mean of the others
         n_eff = w[others].sum() ** 2 / (w[others] ** 2).sum()
-        d2 = offset @ np.linalg.solve(cov, offset) / k
-        out.append(np.sqrt(max(d2, 0.0)) / np.sqrt(1 + 1 / n_eff))
-    return np.asarray(out)
+        inflated = cov * (1 + 1 / n_eff)
+        person = -0.5 * (np.linalg.slogdet(inflated)[1] + offset @ np.linalg.solve(inflated, offset))
+        centred = X[i] - population_mean
+        everyone = population + cov
+        anyone = -0.5 * (np.linalg.slogdet(everyone)[1] + centred @ np.linalg.solve(everyone, centred))
+        out.append(person - anyone)
+    return within, np.asarray(out)
 
 
-def calibrated_threshold(genuine: np.ndarray, k: int, target_frr: float) -> float:
-    """The gate distance beyond which about `target_frr` of genuine probes fall: the quantile of
-    the leave-one-out distances, and with few of them no lower than the chi distribution's
-    (k degrees of freedom, in the per-coefficient unit)."""
-    from scipy.stats import chi2
-
-    theoretical = float(np.sqrt(chi2.ppf(1 - target_frr, k) / k))
+def calibrated_threshold(genuine: np.ndarray, target_frr: float) -> float:
+    """The evidence below which about `target_frr` of genuine probes fall: the quantile of the
+    leave-one-out evidence, and with few of them no higher than 0 (as likely the person as
+    anyone) nor than the lowest of them."""
     if len(genuine) < MIN_GENUINE_FOR_QUANTILE:
-        return max(theoretical, float(np.max(genuine)) if len(genuine) else theoretical)
-    return float(np.quantile(genuine, 1 - target_frr))
+        return min(0.0, float(np.min(genuine))) if len(genuine) else 0.0
+    return float(np.quantile(genuine, target_frr))

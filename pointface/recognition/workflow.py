@@ -15,6 +15,7 @@ import numpy as np
 from ..errors import GalleryError
 from .gallery import Gallery, file_sha256
 from .identity import identity_vector
+from .classifiers import DEFAULT_CLASSIFIER
 from .openset import DEFAULT_FRR, Match
 
 
@@ -63,6 +64,10 @@ class Acquisition:
         settings = {"model_path": str(getattr(model_path, "path", model_path)), "method": method,
                     "components": int(components), "band": band, "intrinsics": intrinsics or "auto",
                     "model_landmarks": landmarks, "identity": self.identity or gallery.identity()}
+        if settings["identity"] == "surface":
+            from ..fitting.identity_surface import SURFACE_VERSION
+
+            settings["surface_version"] = SURFACE_VERSION
         return model_path, options, preprocessing, settings, intrinsics
 
 
@@ -103,7 +108,7 @@ def _model_and_settings(gallery, acquisition):
     model = load_model(model_path)
     settings["model_fingerprint"] = model.fingerprint
     gallery.check_settings(settings)
-    return model_path, options, preprocessing, settings, intrinsics
+    return model, model_path, options, preprocessing, settings, intrinsics
 
 
 def enrol_files(gallery: Gallery, person: str, paths, acquisition: Acquisition = Acquisition(), *,
@@ -115,7 +120,7 @@ def enrol_files(gallery: Gallery, person: str, paths, acquisition: Acquisition =
 
     if not person or not person.strip():
         raise GalleryError("a person needs a non-empty name")
-    model_path, options, preprocessing, settings, intrinsics = _model_and_settings(gallery, acquisition)
+    model, model_path, options, preprocessing, settings, intrinsics = _model_and_settings(gallery, acquisition)
     report = EnrolReport(person)
     todo, shas = [], {}
     for path in map(Path, paths):
@@ -147,6 +152,8 @@ def enrol_files(gallery: Gallery, person: str, paths, acquisition: Acquisition =
         added, duplicates = gallery.enrol(person, good, settings)
         report.added += added
         report.duplicates += duplicates
+    if report.added:  # train and calibrate now, not on the first probe
+        gallery.identifier(DEFAULT_CLASSIFIER, DEFAULT_FRR, model)
     return report
 
 
@@ -160,16 +167,21 @@ def identify_files(gallery: Gallery, paths, acquisition: Acquisition = Acquisiti
     from ..dataset import quality_weight
     from ..fitting.result import describe_failure
     from ..pipeline import fit_many
-    from .classifiers import DEFAULT_CLASSIFIER
 
     if not gallery.people():
         raise GalleryError(f"{gallery.path}: the gallery is empty; enrol people first")
-    model_path, options, preprocessing, settings, intrinsics = _model_and_settings(gallery, acquisition)
-    identifier = gallery.identifier(classifier or DEFAULT_CLASSIFIER, target_frr)
+    model, model_path, options, preprocessing, settings, intrinsics = _model_and_settings(gallery, acquisition)
+    identifier = gallery.identifier(classifier or DEFAULT_CLASSIFIER, target_frr, model)
     identity = settings["identity"]
-    if identity == "coefficients" and identifier.n_features_in_ != options.components:
+    if identity == "surface":
+        from ..fitting.identity_surface import surface_layout
+
+        expected, what = surface_layout(model).n_cells, "identity surface cells"
+    else:
+        expected, what = options.components, "coefficients"
+    if identifier.n_features_in_ != expected:  # before fitting anything
         raise GalleryError(f"{gallery.path}: the gallery's fits have {identifier.n_features_in_} "
-                           f"coefficients, not {options.components}")
+                           f"{what}, not {expected}")
     results = fit_many(list(map(str, paths)), model_path, options, intrinsics_spec=intrinsics,
                        preprocessing=preprocessing, workers=workers, on_done=on_done)
     answers = []
