@@ -160,7 +160,7 @@ def _fit_face(face, model, options, pose_start, range_mm, progress, common, star
     if status == STATUS_OK:  # what recognition compares (identity_surface.py); only of a face
         from .identity_surface import identity_surface
 
-        surface = tuple(float(h) for h in identity_surface(face, model, pose, alpha, beta))
+        surface = tuple(float(h) for h in identity_surface(problem.surface, model, pose, alpha, beta))
     if nose_cue:
         checks["nose_cue_distance_mm"] = metrics.pop("landmark_error_mm", None)
         initial.pop("landmark_error_mm", None)

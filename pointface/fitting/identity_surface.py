@@ -10,8 +10,8 @@ face's normals, averaged over cells of CELL_MM x CELL_MM (in the model's x, y, f
 of the inner face's vertices above BELOW_NOSE_MM under the nose tip (mouth and jaw move with
 expression; the nose, eyes, brows and forehead hardly do). One number per cell, in mm.
 
-Where the scan is not seen (a hole, the far side of a turned face, more than MAX_GAP_MM away
-along the camera ray) a vertex keeps the fitted surface's offset: the cell then leans on the
+Where the scan is not seen (a hole or a depth edge, the far side of a turned face, more than
+MAX_GAP_MM away along the vertex's camera ray) a vertex keeps the fitted surface's offset: the cell then leans on the
 model, never on a guess. The detail is clipped at MAX_DETAIL_MM, so that what lies in front of
 the face (a fringe, glasses, a hand) moves a cell a little, not by its own thickness.
 
@@ -25,11 +25,11 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..camera import project
 from ..depth import DepthMap
 from ..mesh import VertexNormals
 from ..models import MorphableModel
 from ..pose import MODEL_TO_CAMERA, Pose
+from .surface import ScanSurface
 
 # Bump when the definition below changes: a gallery records it and refuses surfaces of another.
 SURFACE_VERSION = 1
@@ -71,8 +71,11 @@ def surface_layout(model: MorphableModel) -> SurfaceLayout:
                          mean=model.mean[use], mean_normals=normals(model.mean)[use], normals=normals)
 
 
-def identity_surface(face: DepthMap, model: MorphableModel, pose: Pose, alpha, beta=None) -> np.ndarray:
-    """(n_cells,) mm: the measured face's height over the mean face per cell (see the module)."""
+def identity_surface(scan: DepthMap | ScanSurface, model: MorphableModel, pose: Pose, alpha,
+                     beta=None) -> np.ndarray:
+    """(n_cells,) mm: the measured face's height over the mean face per cell (see the module).
+    `scan` is the face region, or its ScanSurface (the fit's own, already built)."""
+    surface = scan if isinstance(scan, ScanSurface) else ScanSurface(scan)
     layout = surface_layout(model)
     idx = layout.vertices
     alpha = np.asarray(alpha, float)
@@ -84,22 +87,15 @@ def identity_surface(face: DepthMap, model: MorphableModel, pose: Pose, alpha, b
     camera = pose.apply(fitted)
     rays = camera / np.maximum(np.linalg.norm(camera, axis=1, keepdims=True), 1e-9)
     facing = np.sum((n @ (pose.rotation @ MODEL_TO_CAMERA).T) * rays, axis=1) < -MIN_FACING
-    k = face.intrinsics
-    h, w = face.shape
-    in_front = camera[:, 2] > 0
-    uv = np.zeros((len(idx), 2), np.int64)
-    uv[in_front] = np.rint(project(k, camera[in_front])).astype(np.int64)
-    inside = in_front & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-    z = np.zeros(len(idx))
-    z[inside] = face.depth_mm[uv[inside, 1], uv[inside, 0]]
-    seen = inside & facing & (z > 0) & (np.abs(z - camera[:, 2]) < MAX_GAP_MM)
-    # the scan's depth along the vertex's own ray (the pixel centre is up to half a pixel aside)
-    observed = camera * (z / np.where(in_front, camera[:, 2], 1.0))[:, None]
+    # the scan's depth interpolated at the vertex's sub-pixel projection, on its own ray (as the
+    # Gauss-Newton fit pairs them); no partner across holes and depth edges
+    found, observed, _ = surface.lookup(camera)
+    seen = found & facing & (np.abs(observed[:, 2] - camera[:, 2]) < MAX_GAP_MM)
     in_model = np.linalg.solve(pose.linear, (observed - np.asarray(pose.translation_mm)).T).T
     detail = np.where(seen, np.clip(np.sum(n * (in_model - fitted), axis=1), -MAX_DETAIL_MM,
                                     MAX_DETAIL_MM), 0.0)
-    surface = neutral + detail[:, None] * n
-    height = np.sum(layout.mean_normals * (surface - layout.mean), axis=1)
+    measured = neutral + detail[:, None] * n
+    height = np.sum(layout.mean_normals * (measured - layout.mean), axis=1)
     sums = np.bincount(layout.cells, weights=height, minlength=layout.n_cells)
     counts = np.bincount(layout.cells, minlength=layout.n_cells)
     return sums / np.maximum(counts, 1)
