@@ -160,8 +160,9 @@ def main():
     lines = ["## Recognition", "", f"Machine: {machine()}. Script: `benchmarks/recognition.py`. "
              "Protocol of `pointface evaluate`: each person in turn is the stranger, the first 5 "
              "well-fitted frames of every other person are enrolled and all their other frames "
-             "identified; the gate (distance to the claimed person in the whitened within-person "
-             "space) is calibrated on the enrolled frames alone to 5 % false rejection. "
+             "identified; the gate (the evidence for the claimed person against anyone: a "
+             "log-likelihood ratio, `recognition/openset.py`) is calibrated on the enrolled frames "
+             "alone to 5 % false rejection. "
              "Percentages over all folds.", ""]
     if FACES.exists():
         fits = real_people(args.refit)

@@ -15,7 +15,7 @@ MAX_GAP_MM away along the vertex's camera ray) a vertex keeps the fitted surface
 model, never on a guess. The detail is clipped at MAX_DETAIL_MM, so that what lies in front of
 the face (a fringe, glasses, a hand) moves a cell a little, not by its own thickness.
 
-Measured on kinect2-faces (BENCHMARKS.md "Recognition"): the whitened classifier names 97.4 %
+Measured on kinect2-faces (BENCHMARKS.md "Recognition"): the whitened classifier names 97.3 %
 of the frames right from the identity surface, 83.2 % from the coefficients.
 """
 from __future__ import annotations
@@ -40,7 +40,8 @@ MIN_FACING = 0.2        # a vertex whose normal turns further from its view ray 
 # The detail counts up to this far off the fitted face: what a person's face has beyond the
 # model's span is a few mm, a fringe, glasses or a hand is more. Measured (9 simulated people in
 # hard scenes, 20 components): unclipped, 46 % of strangers' scans were rejected, clipped at 3 mm
-# 87 % (by coefficients 92 %); on kinect2-faces rank-1 98.1 -> 97.4 %, strangers 38 -> 48 %.
+# 87 % (by coefficients 92 %); on kinect2-faces rank-1 98.1 -> 97.4 %, strangers 38 -> 48 %
+# (session 8, nearest-pixel depth and the distance gate of the time).
 MAX_DETAIL_MM = 3.0
 
 
