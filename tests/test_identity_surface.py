@@ -172,27 +172,6 @@ def test_an_older_gallery_keeps_comparing_coefficients_and_gains_the_column_when
     assert g.identity() == "coefficients" and g.samples()[0].tolist() == [[1, 2, 3], [1, 2, 3]]
 
 
-def test_a_gallery_of_pointface_0_1_refuses_to_start_comparing_surfaces(tmp_path):
-    path = tmp_path / "legacy.sqlite"
-    db = sqlite3.connect(path)
-    db.executescript("""
-        CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
-        CREATE TABLE people (id INTEGER PRIMARY KEY, name TEXT NOT NULL UNIQUE, created TEXT NOT NULL);
-        CREATE TABLE scans (id INTEGER PRIMARY KEY, person_id INTEGER NOT NULL, path TEXT NOT NULL,
-            sha256 TEXT NOT NULL, coefficients TEXT NOT NULL, pose TEXT NOT NULL, metrics TEXT NOT NULL,
-            method TEXT NOT NULL, model_fingerprint TEXT NOT NULL, fitted_at TEXT NOT NULL,
-            UNIQUE (person_id, sha256));
-        INSERT INTO meta VALUES ('schema_version', '1');
-        INSERT INTO people VALUES (1, 'alice', 'then');
-        INSERT INTO scans VALUES (1, 1, 'a.png', 'h', '[1, 2, 3]', '{}', '{}', 'gauss-newton', 'abc', 'then');
-    """)
-    db.close()
-    g = Gallery(path)
-    with pytest.raises(GalleryError, match="compares identity coefficients, not surface"):
-        g.enrol("bob", [("b.png", "h2", _result([1, 2, 3, 4]))], SETTINGS)
-    assert g.samples()[0].tolist() == [[1, 2, 3]]  # and it still works
-
-
 def test_a_cached_identifier_that_is_not_one_pointface_wrote_is_retrained(tmp_path):
     """A gallery is data from a file: a cached SVM with an unknown kernel or non-finite values
     is refused when read (and retrained), never computed with."""

@@ -225,6 +225,11 @@ def test_a_pointface_01_gallery_keeps_its_fits_and_loses_its_pickles(tmp_path):
     g = Gallery(path)
     assert g.samples()[0].tolist() == [[1, 2, 3]]
     assert "classifiers" not in {r[0] for r in g.db.execute("SELECT name FROM sqlite_master")}
+    # it compares coefficients, as it always did, and cannot be switched to identity surfaces
+    # (its scans have none)
+    with pytest.raises(GalleryError, match="compares identity coefficients, not surface"):
+        g.enrol("bob", [("b.png", "h2", _result([1, 2, 4]))], {**SETTINGS, "identity": "surface"})
+    assert g.identity() == "coefficients" and g.samples()[0].tolist() == [[1, 2, 3]]
 
 
 def test_corrupt_cells_are_one_line_errors(tmp_path):
