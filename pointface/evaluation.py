@@ -94,7 +94,8 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
 
     `fits` is a fit table (dataset.py: person, status, quality, and s1..sC or a1..aN in frame
     order); `identity` says which of them is compared (recognition/identity.py); `model`, the
-    fitted model, gives the gate its population covariance (needed for "surface"). For each
+    fitted model, gives the gate its population covariance for "surface" (default: the
+    packaged default model, checked against the table's fingerprints). For each
     fold one person is held out; the first `enrolled` well-fitted frames of every other person are
     enrolled, their remaining frames are probes, and all the held-out person's frames are
     strangers who should be rejected. Frames whose fit failed are never enrolled; as probes they
@@ -125,7 +126,18 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
                          f"table written before pointface fitted it?): fit the scans again, or "
                          f"compare the coefficients")
     weights = fits.quality.to_numpy(float) if quality_weights else np.ones(len(fits))
-    population = population_covariance(identity, X.shape[1], model)
+    if identity == "surface" and model is None:  # the packaged default, if it made the fits
+        from .models import load_model
+
+        model = load_model("default")
+        made = set(fits.model_fingerprint[ok].astype(str)) if "model_fingerprint" in fits else set()
+        if made - {model.fingerprint}:
+            raise InputError(f"the fits were made with model {', '.join(sorted(made))}, not the "
+                             "default: pass the fitted model (model=...)")
+    try:
+        population = population_covariance(identity, X.shape[1], model)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
     ok_rank = fits[ok].groupby("person").cumcount().reindex(fits.index)  # frames are in order
     enrol_mask = ok & (ok_rank.to_numpy() < enrolled)
     people = sorted(fits.person.unique())

@@ -388,5 +388,24 @@ def test_calibration_holds_with_few_scans_in_many_coefficients():
     X = np.concatenate([c + rng.normal(0, 1, (5, 20)) for c in centres])
     y = np.repeat([f"p{i}" for i in range(6)], 5)
     probes = np.concatenate([c + rng.normal(0, 1, (50, 20)) for c in centres])
-    identifier = Identifier("whitened", 0.05).fit(X, y)
+    # the people's spread (3 per coefficient) as the gate's population
+    identifier = Identifier("whitened", 0.05, population_covariance=9 * np.eye(20)).fit(X, y)
     assert np.mean([m.person is None for m in identifier.identify(probes)]) <= 0.10
+
+
+def test_a_probe_far_from_everyone_outside_the_populations_span_is_rejected():
+    """Identity surfaces have more values than the model has components: the population
+    covariance leaves directions out. A probe far off in them (a hand, a fringe) must lose
+    evidence, not gain it."""
+    rng = np.random.default_rng(4)
+    basis = np.linalg.qr(rng.normal(size=(12, 3)))[0]  # the population varies in 3 of 12
+    population = 4.0 * basis @ basis.T
+    centres = rng.normal(0, 2, (5, 3)) @ basis.T + rng.normal(0, 0.5, (5, 12))
+    X = np.concatenate([c + rng.normal(0, 0.3, (6, 12)) for c in centres])
+    y = np.repeat([f"p{i}" for i in range(5)], 6)
+    identifier = Identifier("whitened", 0.05, population).fit(X, y)
+    outside = np.linalg.svd(np.eye(12) - basis @ basis.T)[0][:, 0]
+    evidence = [identifier.identify(centres[0] + d * outside)[0].evidence for d in (0, 3, 10, 30)]
+    assert evidence == sorted(evidence, reverse=True), evidence
+    assert all(identifier.identify(centres[0] + d * outside)[0].person is None for d in (10, 30))
+    assert identifier.identify(centres[0])[0].person == "p0"

@@ -58,7 +58,8 @@ def pooled_scatter(X, codes, weights):
     residual = (X - means[codes]) * np.sqrt(weights / weights.mean())[:, None]
     dof = len(X) - (codes.max() + 1)
     shrinkage = 1.0
-    if dof > 1 and np.any(residual):
+    scale = max(float(np.abs(X).max()), 1.0) if X.size else 1.0
+    if dof > 1 and np.abs(residual).max(initial=0.0) > 1e-9 * scale:  # not rounding: real scatter
         from sklearn.covariance import ledoit_wolf_shrinkage
 
         shrinkage = float(ledoit_wolf_shrinkage(residual, assume_centered=True))
@@ -72,7 +73,7 @@ def shrunk_covariance(scatter, dof, shrinkage) -> np.ndarray:
         return np.eye(k)
     cov = scatter / dof
     target = np.trace(cov) / k
-    if target <= 0:
+    if not target > 1e-12:  # no scatter at all (duplicates, rounding): nothing to whiten by
         return np.eye(k)
     return (1 - shrinkage) * cov + shrinkage * target * np.eye(k)
 

@@ -5,14 +5,20 @@ The gate is the same for every classifier, so that their answers are comparable.
 evidence that the probe x is the claimed person c rather than anyone at all, as a log-likelihood
 ratio (a two-covariance model, as in PLDA):
 
-    evidence = log N(x; mean_c, W (1 + 1/n_c)) - log N(x; population mean, B + W)
+    evidence = log N(x; mean_c, W (1 + 1/n_c)) - log N(x; population mean, A)
+    A = B + beta P + W (1 + 1/n_min)
 
 W is the pooled within-person covariance of the enrolled scans (Ledoit-Wolf shrunk, so that a
 handful of scans is enough), n_c the effective number of c's scans, and B the covariance of
 identities in the population: the model's own (the identity matrix for shape coefficients in
 sigmas; for identity surfaces the surface covariance the model's components make). A probe
 that is near c but ordinary for anyone scores less than one near c and unusual for the
-population. The threshold is the `target_frr` quantile of the enrolled scans' own leave-one-out
+population. B of identity surfaces has the rank of the model (20 of 104 cells), but real faces
+also differ outside the model's span (that is why the surface is compared): P projects onto the
+directions B leaves out, and beta is the enrolled people's spread there (at least a person's
+own). With W (1 + 1/n_min) in A, "anyone" is never narrower than any enrolled person in any
+direction, so the evidence falls for a probe far from everyone (a fringe, a hand, glasses)
+instead of growing with its distance. The threshold is the `target_frr` quantile of the enrolled scans' own leave-one-out
 evidence, so that about `target_frr` of genuine probes are rejected; with fewer than
 MIN_GENUINE_FOR_QUANTILE of them it is no higher than 0 (as likely c as anyone).
 
@@ -85,9 +91,11 @@ class Identifier:
         self.classifier_ = make_classifier(self.classifier).fit(X, y, sample_weight=sample_weight)
         self.gate_ = WhitenedDistanceClassifier().fit(X, y, sample_weight=sample_weight)
         w = np.ones(len(X)) if sample_weight is None else np.asarray(sample_weight, float)
-        self.population_ = population
         self.population_mean_ = np.average(X[w > 0], axis=0, weights=w[w > 0])
-        self.within_, self.genuine_ = _genuine_evidence(X, y, w, population, self.population_mean_)
+        self.within_ = _within(X, y, w)
+        self.population_ = _anyone_beyond_within(population, self.within_, X, y, w)
+        self.min_count_ = float(self.gate_.counts_.min())
+        self.genuine_ = _genuine_evidence(X, y, w, self.population_, self.min_count_)
         self.threshold_ = calibrated_threshold(self.genuine_, self.target_frr)
         self._prepare()
         return self
@@ -95,7 +103,7 @@ class Identifier:
     def _prepare(self):
         """The factorisations every probe needs, once."""
         self._within_logdet = np.linalg.slogdet(self.within_)[1]
-        total = self.population_ + self.within_
+        total = self.population_ + self.within_ * (1 + 1 / self.min_count_)
         self._total_logdet = np.linalg.slogdet(total)[1]
         self._total_inverse = np.linalg.inv(total)
 
@@ -160,7 +168,7 @@ class Identifier:
         gate_params, gate_arrays = get_state(self.gate_)
         params = {"classifier": self.classifier, "target_frr": self.target_frr,
                   "threshold": self.threshold_, "classifier_state": clf_params,
-                  "gate_state": gate_params}
+                  "gate_state": gate_params, "min_count": self.min_count_}
         arrays = {**{f"classifier.{k}": v for k, v in clf_arrays.items()},
                   **{f"gate.{k}": v for k, v in gate_arrays.items()}, "genuine": self.genuine_,
                   "population": self.population_, "population_mean": self.population_mean_,
@@ -171,11 +179,18 @@ class Identifier:
     def from_state(cls, params: dict, arrays: dict) -> "Identifier":
         try:
             self = cls(params["classifier"], float(params["target_frr"]))
+            if not 0 < self.target_frr < 1:
+                raise ValueError("target_frr out of range")
             self.threshold_ = float(params["threshold"])
+            self.min_count_ = float(params["min_count"])
+            if not self.min_count_ >= 1:
+                raise ValueError("min_count out of range")
             self.genuine_ = np.asarray(arrays["genuine"], float)
             pick = lambda prefix: {k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)}
             self.classifier_ = classifier_from_state(params["classifier_state"], pick("classifier."))
             self.gate_ = classifier_from_state(params["gate_state"], pick("gate."))
+            if type(self.gate_) is not WhitenedDistanceClassifier or not np.all(self.gate_.counts_ >= 1):
+                raise ValueError("not the gate pointface stores")
             k = self.gate_.n_features_in_
             self.population_ = np.asarray(arrays["population"], float)
             self.population_mean_ = np.asarray(arrays["population_mean"], float)
@@ -186,6 +201,10 @@ class Identifier:
             if not all(np.all(np.isfinite(a)) for a in (self.population_, self.within_,
                                                         self.population_mean_, self.genuine_)):
                 raise ValueError("values that are not finite")
+            np.linalg.cholesky(self.within_)  # positive definite, or LinAlgError
+            if np.linalg.eigvalsh((self.population_ + self.population_.T) / 2).min() < -1e-9 * max(
+                    1.0, float(np.abs(self.population_).max())):
+                raise ValueError("the population covariance is not positive semi-definite")
             self.population_covariance = self.population_
             self._prepare()
         except (KeyError, TypeError, ValueError, np.linalg.LinAlgError) as exc:
@@ -195,20 +214,55 @@ class Identifier:
         return self
 
 
-def _genuine_evidence(X, y, w, population, population_mean) -> tuple[np.ndarray, np.ndarray]:
-    """The gate's within-person covariance W, and each enrolled scan's evidence for its own
-    person without it: the person's mean and W estimated without it (an in-sample covariance
-    would make a scan look closer to its person than a new probe is), corrected like a probe's
-    for the size of that mean. People with one scan have none. At most MAX_GENUINE scans, a
-    seeded sample beyond. The population mean keeps the scan (one of many)."""
+def _within(X, y, w) -> np.ndarray:
+    """The gate's within-person covariance W (as the whitened classifier's), its eigenvalues
+    floored like that classifier's whitening so that both describe one covariance."""
+    from .classifiers import within_person_covariance
+
+    keep = w > 0
+    _, codes = np.unique(np.asarray(y)[keep], return_inverse=True)
+    cov = within_person_covariance(X[keep], codes, w[keep])
+    values, vectors = np.linalg.eigh((cov + cov.T) / 2)
+    values = np.maximum(values, 1e-9 * values.max())
+    return (vectors * values) @ vectors.T
+
+
+def _anyone_beyond_within(population, within, X, y, w) -> np.ndarray:
+    """B + beta P (see the module): the population covariance, widened in the directions it
+    leaves out by the enrolled people's spread there, and at least by a person's own."""
+    values, vectors = np.linalg.eigh((population + population.T) / 2)
+    span = vectors[:, values > 1e-9 * max(values.max(), 1e-300)]
+    outside = np.eye(len(population)) - span @ span.T
+    rank = float(np.trace(outside))
+    if rank < 0.5:  # B has every direction (coefficients in sigmas): nothing left out
+        return population
+    keep = w > 0
+    people, codes = np.unique(np.asarray(y)[keep], return_inverse=True)
+    means = np.stack([np.average(X[keep][codes == c], axis=0, weights=w[keep][codes == c])
+                      for c in range(len(people))])
+    between = 0.0
+    if len(means) > 1:
+        off = (means - means.mean(axis=0)) @ outside
+        between = float((off ** 2).sum() / (len(means) - 1) / rank)
+    own = float(np.trace(outside @ within @ outside) / rank)
+    return population + max(between, own) * outside
+
+
+def _genuine_evidence(X, y, w, anyone_beyond_within, min_count) -> np.ndarray:
+    """Each enrolled scan's evidence for its own person without it: the person's mean, W and
+    the population mean estimated without it (an in-sample estimate would make a scan look
+    closer to its person than a new probe is), corrected like a probe's for the size of that
+    mean. People with one scan have none. At most MAX_GENUINE scans, a seeded sample beyond.
+    The shrinkage of W and the population's width are the full enrolment's (one of many scans;
+    recomputing them per scan costs a Ledoit-Wolf estimate each)."""
     from .classifiers import pooled_scatter, shrunk_covariance
 
     keep = w > 0
     X, y, w = X[keep], np.asarray(y)[keep], w[keep]
     classes, codes = np.unique(y, return_inverse=True)
     scatter, dof, shrinkage, means = pooled_scatter(X, codes, w)
-    within = shrunk_covariance(scatter, dof, shrinkage)
     relative = w / w.mean()
+    weighted_sum, weight_total = (w[:, None] * X).sum(axis=0), w.sum()
     candidates = np.flatnonzero(np.bincount(codes)[codes] >= 2)
     if len(candidates) > MAX_GENUINE:
         candidates = np.sort(np.random.default_rng(0).choice(candidates, MAX_GENUINE, replace=False))
@@ -224,11 +278,11 @@ def _genuine_evidence(X, y, w, population, population_mean) -> tuple[np.ndarray,
         n_eff = w[others].sum() ** 2 / (w[others] ** 2).sum()
         inflated = cov * (1 + 1 / n_eff)
         person = -0.5 * (np.linalg.slogdet(inflated)[1] + offset @ np.linalg.solve(inflated, offset))
-        centred = X[i] - population_mean
-        everyone = population + cov
+        centred = X[i] - (weighted_sum - w[i] * X[i]) / (weight_total - w[i])
+        everyone = anyone_beyond_within + cov * (1 + 1 / min(min_count, n_eff))
         anyone = -0.5 * (np.linalg.slogdet(everyone)[1] + centred @ np.linalg.solve(everyone, centred))
         out.append(person - anyone)
-    return within, np.asarray(out)
+    return np.asarray(out)
 
 
 def calibrated_threshold(genuine: np.ndarray, target_frr: float) -> float:
