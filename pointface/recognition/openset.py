@@ -24,8 +24,8 @@ MIN_GENUINE_FOR_QUANTILE of them it is no higher than 0 (as likely c as anyone).
 
 Measured on kinect2-faces (the same identity surfaces, BENCHMARKS.md "Recognition"): against
 the whitened distance to the claimed person alone, detection at 5 % false acceptance (DIR)
-53.0 -> 64.4 %, and at the same 10.8 % of genuine probes rejected, strangers rejected 36.7 ->
-66.6 %; on simulated people in hard scenes DIR 86.5 -> 92.9 % (offline, session 8).
+53.0 -> 58.4 %, and at the same 14.5 % of genuine probes rejected, strangers rejected 43.7 ->
+74.6 %.
 
 The whitened distance to the claimed person (in within-person standard deviations per value) is
 still reported with every answer.
