@@ -856,7 +856,7 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
       pointface evaluate --model ICT-FaceKit/FaceXModel --hair-mm 8 --csv eval
     """
     from .dataset import fit_dataset, person_frames, read_fit_table
-    from .evaluation import fit_people, open_set_protocol
+    from .evaluation import fit_people, open_set_protocol, other_models
 
     from .outputs import FIGURE, TABLE, OutputPlan
 
@@ -870,9 +870,9 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
     model = load_model(model_path or "default")  # its population covariance goes to the gate
     if reuse:
         fits = read_fit_table(fits_path)
-        printed = set(fits.model_fingerprint[fits.status == "ok"].astype(str)) if "model_fingerprint" in fits else set()
-        if printed - {model.fingerprint}:
-            raise PointfaceError(f"{fits_path}: fitted with another model ({', '.join(sorted(printed))}) "
+        others = other_models(fits, model)
+        if others:
+            raise PointfaceError(f"{fits_path}: fitted with another model ({', '.join(sorted(others))}) "
                                  f"than {model_path or 'default'} ({model.fingerprint}); pass its --model")
     else:
         pairs = person_frames(folder) if folder else None

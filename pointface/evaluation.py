@@ -88,6 +88,13 @@ def fit_people(model, people, scans, fit_options, *, seed=0, hair_mm=0.0, progre
 FPIRS = (0.01, 0.05, 0.1)
 
 
+def other_models(fits, model) -> set:
+    """The model fingerprints of a fit table's ok fits that are not `model`'s."""
+    if "model_fingerprint" not in fits:
+        return set()
+    return set(fits.model_fingerprint[fits.status == "ok"].astype(str)) - {model.fingerprint}
+
+
 def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: float = 0.05,
                       quality_weights: bool = True, identity: str = "surface", model=None):
     """The thesis's protocol with every person in turn as the stranger.
@@ -130,9 +137,9 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
         from .models import load_model
 
         model = load_model("default")
-        made = set(fits.model_fingerprint[ok].astype(str)) if "model_fingerprint" in fits else set()
-        if made - {model.fingerprint}:
-            raise InputError(f"the fits were made with model {', '.join(sorted(made))}, not the "
+        others = other_models(fits, model)
+        if others:
+            raise InputError(f"the fits were made with model {', '.join(sorted(others))}, not the "
                              "default: pass the fitted model (model=...)")
     try:
         population = population_covariance(identity, X.shape[1], model)

@@ -120,14 +120,16 @@ class Identifier:
         of the person's mean (within-person sigmas per value)."""
         return self.gate_.distances(np.atleast_2d(X)) / np.sqrt(1 + 1 / self.gate_.counts_)
 
-    def evidence(self, X) -> np.ndarray:
+    def evidence(self, X, distances=None) -> np.ndarray:
         """(n, n_classes): the gate's log-likelihood ratio of each row being each person rather
-        than anyone (higher: more evidence for the person)."""
+        than anyone (higher: more evidence for the person). `distances`: X's gate_distances,
+        when the caller has them already."""
         X = np.atleast_2d(np.asarray(X, float))
         k = X.shape[1]
+        if distances is None:
+            distances = self.gate_distances(X)
         inflation = 1 + 1 / self.gate_.counts_
-        person = -0.5 * (k * np.log(inflation) + self._within_logdet
-                         + k * self.gate_distances(X) ** 2)
+        person = -0.5 * (k * np.log(inflation) + self._within_logdet + k * distances ** 2)
         offset = X - self.population_mean_
         anyone = -0.5 * (self._total_logdet
                          + np.einsum("ij,jk,ik->i", offset, self._total_inverse, offset))
@@ -139,7 +141,8 @@ class Identifier:
         X = np.atleast_2d(np.asarray(X, float))
         limit = self.threshold_ if threshold is None else float(threshold)
         scores = self.classifier_.class_scores(X)
-        distances, evidence = self.gate_distances(X), self.evidence(X)
+        distances = self.gate_distances(X)
+        evidence = self.evidence(X, distances)
         index = {c: i for i, c in enumerate(self.gate_.classes_)}
         out = []
         for row, distance_row, evidence_row in zip(scores, distances, evidence):

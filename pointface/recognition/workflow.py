@@ -191,10 +191,6 @@ def identify_files(gallery: Gallery, paths, acquisition: Acquisition = Acquisiti
             answers.append(ProbeAnswer(path, None, "error", (error,)))
         elif not result.ok:
             answers.append(ProbeAnswer(path, None, result.status, (describe_failure(result),), (result,)))
-        elif len(identity_vector(result, identity)) != identifier.n_features_in_:
-            raise GalleryError(f"{gallery.path}: the gallery's identity {identity} has "
-                               f"{identifier.n_features_in_} values, the fit of {path} "
-                               f"{len(identity_vector(result, identity))}")
         else:
             good.append((path, result))
     if fuse:
