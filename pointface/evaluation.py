@@ -132,6 +132,17 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
         raise InputError(f"the fit table has no identity {identity} for every fitted scan (a "
                          f"table written before pointface fitted it?): fit the scans again, or "
                          f"compare the coefficients")
+    if identity == "surface" and ok.any():
+        from .fitting.identity_surface import SURFACE_VERSION
+
+        # tables written before the version was recorded hold version 1
+        recorded = fits.get("surface_version", pd.Series(np.nan, index=fits.index))[ok]
+        versions = set(recorded.fillna(1).astype(int).tolist())
+        if versions != {SURFACE_VERSION}:
+            found = " and ".join(str(v) for v in sorted(versions))
+            raise InputError(f"the fit table's identity surfaces are of version {found}, this "
+                             f"pointface measures version {SURFACE_VERSION}: fit the scans again, "
+                             f"or compare the coefficients")
     weights = fits.quality.to_numpy(float) if quality_weights else np.ones(len(fits))
     if identity == "surface" and model is None:  # the packaged default, if it made the fits
         from .models import load_model

@@ -21,17 +21,38 @@ def default_model():
     return load_model("default")
 
 
-def _true_heights(model, alpha):
-    """The identity surface of the model instance itself: its heights over the mean face along
-    the mean face's normals, averaged per cell (as identity_surface.py defines them)."""
+def _true_heights(model, alpha, extra=0.0):
+    """The identity surface of the model instance itself (plus `extra` mm per vertex): its
+    heights over the mean face along the mean face's normals, per cell, the rigid part out."""
     layout = surface_layout(model)
     shape = model.instance(alpha, vertices=layout.vertices)
-    return _cell_means(layout, np.sum(layout.mean_normals * (shape - layout.mean), axis=1))
+    return layout.cell_heights(np.sum(layout.mean_normals * (shape - layout.mean), axis=1) + extra)
 
 
 def _cell_means(layout, values):
     return (np.bincount(layout.cells, values, layout.n_cells)
             / np.bincount(layout.cells, minlength=layout.n_cells))
+
+
+def test_a_face_moved_a_little_keeps_its_surface(default_model):
+    """A fit whose pose is a few degrees off measures the face tilted about the nose: the
+    surface takes that rigid part out, so the heights are those of the face itself."""
+    from pointface.pose import rotation_matrix
+
+    layout = surface_layout(default_model)
+    rng = np.random.default_rng(4)
+    shape = default_model.instance(np.clip(rng.standard_normal(default_model.n_components), -2, 2),
+                                   vertices=layout.vertices)
+    tip = default_model.mean[default_model.nose_tip]
+    moved = (shape - tip) @ rotation_matrix(4.0, -3.0, 2.0).T + tip + [1.0, -1.5, 2.0]
+
+    def heights(points):
+        return np.sum(layout.mean_normals * (points - layout.mean), axis=1)
+
+    plain = np.abs(_cell_means(layout, heights(moved)) - _cell_means(layout, heights(shape)))
+    kept = np.abs(layout.cell_heights(heights(moved)) - layout.cell_heights(heights(shape)))
+    assert np.percentile(plain, 90) > 3.0, plain.max()  # the motion does move the cells
+    assert np.percentile(kept, 90) < 0.3 and kept.max() < 1.0, (np.percentile(kept, 90), kept.max())
 
 
 @pytest.mark.parametrize("rotation", [(0.0, 30.0, 0.0), (-20.0, -25.0, 15.0)])
@@ -76,7 +97,7 @@ def test_the_surface_measures_what_the_model_cannot_make(default_model):
     assert result.ok, result.reasons
     layout = surface_layout(m)
     bump_cells = _cell_means(layout, bump[layout.vertices])
-    truth = _true_heights(m, alpha) + bump_cells
+    truth = _true_heights(m, alpha, bump[layout.vertices])
     measured = np.asarray(result.identity_surface)
     model_only = _true_heights(m, result.shape_coefficients)
     on = bump_cells > 1.0
@@ -189,3 +210,30 @@ def test_a_cached_identifier_that_is_not_one_pointface_wrote_is_retrained(tmp_pa
             (params, {**arrays, "support_": np.array(3)})):
         with pytest.raises(ValueError, match="not a stored classifier"):
             classifier_from_state(json.loads(json.dumps(bad_params)), bad_arrays)
+
+
+def test_a_gallery_of_older_identity_surfaces_is_refused_with_one_line(tmp_path):
+    """Surfaces of another definition do not compare: the gallery says so instead of answering."""
+    from pointface.fitting.identity_surface import SURFACE_VERSION
+
+    g = Gallery(tmp_path / "g.sqlite")
+    g.enrol("alice", [("a.png", "h1", _result([1, 2, 3, 4]))],
+            {**SETTINGS, "surface_version": SURFACE_VERSION - 1})
+    with pytest.raises(GalleryError, match=f"identity surfaces of version {SURFACE_VERSION - 1}, "
+                                           f"this pointface measures version {SURFACE_VERSION}"):
+        g.check_settings({**SETTINGS, "surface_version": SURFACE_VERSION})
+
+
+def test_a_fit_table_of_older_identity_surfaces_is_refused():
+    """A table written before the surface's version was recorded holds version 1 surfaces: the
+    protocol refuses to compare them with this version's population (one line)."""
+    import pandas as pd
+
+    from pointface.errors import InputError
+    from pointface.evaluation import open_set_protocol
+    from pointface.fitting.identity_surface import SURFACE_VERSION
+
+    table = pd.DataFrame({"scan": ["a.png", "b.png"], "person": ["alice", "bob"], "status": "ok",
+                          "quality": 1.0, "s1": [1.0, 2.0], "s2": [0.5, 0.1]})
+    with pytest.raises(InputError, match=f"version 1, this pointface measures version {SURFACE_VERSION}"):
+        open_set_protocol(table)

@@ -15,6 +15,14 @@ MAX_GAP_MM away along the vertex's camera ray) a vertex keeps the fitted surface
 model, never on a guess. The detail is clipped at MAX_DETAIL_MM, so that what lies in front of
 the face (a fringe, glasses, a hand) moves a cell a little, not by its own thickness.
 
+Heights change with the fit's pose as well as with the face: a pose a few degrees off (a head
+pitched by 25-35 deg, where the fit's pose and the forehead's slope trade against each other) tilts
+every height about the nose. So the surface is measured modulo a small rigid motion: the part of
+the cells' heights that a rotation and a translation of the mean face would make (`rigid_motion`,
+6 of the 104 directions) is taken out. On kinect2-faces, real frames at 25-35 deg of pitch were
+most of the falsely rejected ones; without the rigid part, detection at 5 % false acceptance
+(DIR) rose 58.4 -> 73.8 % and the strangers rejected 74.6 -> 87.5 % (offline, on session 8's fits).
+
 Measured on kinect2-faces (BENCHMARKS.md "Recognition"): the whitened classifier names 97.3 %
 of the frames right from the identity surface, 83.2 % from the coefficients.
 """
@@ -32,7 +40,7 @@ from ..pose import MODEL_TO_CAMERA, Pose
 from .surface import ScanSurface
 
 # Bump when the definition below changes: a gallery records it and refuses surfaces of another.
-SURFACE_VERSION = 1
+SURFACE_VERSION = 2  # 2: the rigid part taken out
 CELL_MM = 10.0          # cell side: 28 vertices in the mean (median 16; a few edge cells hold 1-5)
 BELOW_NOSE_MM = 15.0    # cells start this far under the nose tip: the mouth is left out
 MAX_GAP_MM = 10.0       # along the camera ray: farther, the pixel is something else (hair, a hand)
@@ -55,6 +63,13 @@ class SurfaceLayout:
     mean: np.ndarray          # (m, 3) the mean face at those vertices
     mean_normals: np.ndarray  # (m, 3) its unit normals
     normals: VertexNormals    # of the whole mesh (the fitted instance's)
+    without_rigid: np.ndarray  # (n_cells, n_cells) projection off the heights a rigid motion makes
+
+    def cell_heights(self, heights: np.ndarray) -> np.ndarray:
+        """Per-vertex heights (m,) or (m, j) -> the identity surface's cells (n_cells,) or
+        (n_cells, j): cell means, the rigid part taken out."""
+        means = _cell_means(self.cells, self.n_cells, heights.reshape(len(heights), -1))
+        return (self.without_rigid @ means).reshape((self.n_cells,) + heights.shape[1:])
 
 
 @lru_cache(maxsize=4)
@@ -68,8 +83,27 @@ def surface_layout(model: MorphableModel) -> SurfaceLayout:
     key = np.floor(rel[use, :2] / CELL_MM).astype(np.int64)
     _, cells = np.unique(key, axis=0, return_inverse=True)
     cells = cells.ravel()
-    return SurfaceLayout(vertices=use, cells=cells, n_cells=int(cells.max()) + 1 if len(use) else 0,
-                         mean=model.mean[use], mean_normals=normals(model.mean)[use], normals=normals)
+    n_cells = int(cells.max()) + 1 if len(use) else 0
+    mean_normals = normals(model.mean)[use]
+    rigid = rigid_motion(rel[use], mean_normals, cells, n_cells)
+    without_rigid = np.eye(n_cells) - rigid @ np.linalg.pinv(rigid) if n_cells else np.eye(0)
+    return SurfaceLayout(vertices=use, cells=cells, n_cells=n_cells, mean=model.mean[use],
+                         mean_normals=mean_normals, normals=normals, without_rigid=without_rigid)
+
+
+def rigid_motion(points: np.ndarray, normals: np.ndarray, cells: np.ndarray, n_cells: int) -> np.ndarray:
+    """(n_cells, 6): how the cells' mean heights change with a small rotation about each axis
+    (per radian, about the nose tip: `points` are relative to it) and a translation along each
+    (per mm) of the surface: a height along normal n moves by n . (w x p + t)."""
+    turns = np.stack([np.sum(normals * np.cross(axis, points), axis=1) for axis in np.eye(3)], axis=1)
+    return _cell_means(cells, n_cells, np.concatenate([turns, normals], axis=1))
+
+
+def _cell_means(cells: np.ndarray, n_cells: int, values: np.ndarray) -> np.ndarray:
+    """(m, j) per-vertex values -> (n_cells, j) their means per cell."""
+    counts = np.maximum(np.bincount(cells, minlength=n_cells), 1)
+    return np.stack([np.bincount(cells, values[:, j], n_cells) for j in range(values.shape[1])],
+                    axis=1) / counts[:, None]
 
 
 def identity_surface(scan: DepthMap | ScanSurface, model: MorphableModel, pose: Pose, alpha,
@@ -96,10 +130,7 @@ def identity_surface(scan: DepthMap | ScanSurface, model: MorphableModel, pose: 
     detail = np.where(seen, np.clip(np.sum(n * (in_model - fitted), axis=1), -MAX_DETAIL_MM,
                                     MAX_DETAIL_MM), 0.0)
     measured = neutral + detail[:, None] * n
-    height = np.sum(layout.mean_normals * (measured - layout.mean), axis=1)
-    sums = np.bincount(layout.cells, weights=height, minlength=layout.n_cells)
-    counts = np.bincount(layout.cells, minlength=layout.n_cells)
-    return sums / np.maximum(counts, 1)
+    return layout.cell_heights(np.sum(layout.mean_normals * (measured - layout.mean), axis=1))
 
 
 def surface_population_covariance(model: MorphableModel) -> np.ndarray:
@@ -109,8 +140,5 @@ def surface_population_covariance(model: MorphableModel) -> np.ndarray:
     is for the population by it (recognition/openset.py)."""
     layout = surface_layout(model)
     block = model.component_block(model.n_components, layout.vertices) * model.sigma
-    per_vertex = np.einsum("mi,mik->mk", layout.mean_normals, block)
-    counts = np.bincount(layout.cells, minlength=layout.n_cells)
-    heights = np.stack([np.bincount(layout.cells, per_vertex[:, j], layout.n_cells)
-                        for j in range(per_vertex.shape[1])], axis=1) / counts[:, None]
+    heights = layout.cell_heights(np.einsum("mi,mik->mk", layout.mean_normals, block))
     return heights @ heights.T

@@ -340,8 +340,13 @@ class Gallery:
                                f"({stored['model_fingerprint']}), not {settings.get('model_path')} "
                                f"({settings.get('model_fingerprint')}); pass --model "
                                f"{stored['model_path']}{hint}")
+        if "surface_version" in stored and "surface_version" in settings \
+                and stored["surface_version"] != settings["surface_version"]:
+            raise GalleryError(f"{self.path}: the gallery holds identity surfaces of version "
+                               f"{stored['surface_version']}, this pointface measures version "
+                               f"{settings['surface_version']}: enrol the people again into a new "
+                               f"gallery (`pointface gallery show PERSON` lists their scans)")
         for key, option in (("method", "--method"), ("components", "--components"),
-                            ("surface_version", "the pointface version that enrolled them"),
                             ("band", "--band/--near/--far"), ("intrinsics", "--intrinsics"),
                             ("model_landmarks", "--model-landmarks")):
             if key in stored and key in settings and stored[key] != settings[key]:
