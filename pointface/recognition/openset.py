@@ -22,10 +22,10 @@ instead of growing with its distance. The threshold is the `target_frr` quantile
 evidence, so that about `target_frr` of genuine probes are rejected; with fewer than
 MIN_GENUINE_FOR_QUANTILE of them it is no higher than 0 (as likely c as anyone).
 
-Measured on kinect2-faces (the same identity surfaces, BENCHMARKS.md "Recognition"): against
-the whitened distance to the claimed person alone, detection at 5 % false acceptance (DIR)
-53.0 -> 58.4 %, and at the same 14.5 % of genuine probes rejected, strangers rejected 43.7 ->
-74.6 %.
+Measured on kinect2-faces (session 8, the same version-1 identity surfaces, BENCHMARKS.md
+"Recognition"): against the whitened distance to the claimed person alone, detection at 5 %
+false acceptance (DIR) 53.0 -> 58.4 %, and at the same 14.5 % of genuine probes rejected,
+strangers rejected 43.7 -> 74.6 %. (Version 2 surfaces, session 9: DIR 73.8 %.)
 
 The whitened distance to the claimed person (in within-person standard deviations per value) is
 still reported with every answer.
