@@ -88,6 +88,25 @@ def test_fused_frames_answer_once():
     assert match.person == "p1"
 
 
+def test_fused_frames_of_a_stranger_are_rejected_as_often_as_single_frames():
+    """Six frames of a stranger near an enrolled person: fused, they must not look closer to
+    that person than one frame does (their mean identity, judged like one frame, did: its noise
+    averages out, so 27 % of such sequences were rejected against 51 % of single frames)."""
+    single, fused, genuine = [], [], []
+    for seed in range(30):
+        X, y = _people(n_people=6, n_scans=12, noise=0.3, seed=seed)
+        train = np.tile(np.arange(12) < 6, 6)
+        identifier = Identifier("whitened").fit(X[train], y[train])
+        rng = np.random.default_rng(100 + seed)
+        near = X[(y == "p1") & train].mean(0) + 1.2 * rng.normal(0, 1, X.shape[1]) / np.sqrt(X.shape[1])
+        stranger = near + rng.normal(0, 0.3, (6, X.shape[1]))
+        single.append(np.mean([m.person is None for m in identifier.identify(stranger)]))
+        fused.append(identifier.identify_fused(stranger).person is None)
+        genuine.append(identifier.identify_fused(X[(y == "p1") & ~train]).person == "p1")
+    assert np.mean(fused) >= np.mean(single) - 0.1, (np.mean(fused), np.mean(single))
+    assert np.mean(genuine) >= 0.9
+
+
 def _result(coefficients, fingerprint="abc", status="ok"):
     return FitResult(tuple(map(float, coefficients)), (), Pose(), {"relative_error_percent": 1.0}, {},
                      "gauss-newton", "m", "default", fingerprint, {"fit_s": 0.1}, status=status,

@@ -158,12 +158,22 @@ class Identifier:
         return out
 
     def identify_fused(self, X, sample_weight=None, threshold: float | None = None) -> Match:
-        """One answer for several fits of one probe (a short sequence): their quality-weighted
-        mean identity, judged like a single probe (no credit is taken for the frames being
-        several: frames of one sequence are not independent)."""
+        """One answer for several fits of one probe (a short sequence): the classifier judges
+        their quality-weighted mean identity, and the gate the frames' quality-weighted mean
+        evidence for that person against the single-frame limit. No credit is taken for the
+        frames being several (frames of one sequence are not independent), and none is given
+        away: the mean identity judged like one frame looked closer to everyone, so a fused
+        stranger was accepted more often than a single frame (kinect2-faces, 6 frames: strangers
+        rejected 57.4 % that way, 98.1 % by the mean evidence; BENCHMARKS.md "Recognition")."""
+        from dataclasses import replace
+
         X = np.atleast_2d(np.asarray(X, float))
         w = np.ones(len(X)) if sample_weight is None else np.asarray(sample_weight, float)
-        return self.identify(np.average(X, axis=0, weights=w)[None], threshold)[0]
+        answer = self.identify(np.average(X, axis=0, weights=w)[None], threshold)[0]
+        person = list(self.gate_.classes_).index(answer.best)
+        evidence = float(np.average(self.evidence(X)[:, person], weights=w))
+        return replace(answer, evidence=evidence,
+                       person=answer.best if evidence >= answer.threshold else None)
 
     # ---- plain-data state (the gallery caches it; no pickle) ----------------------------------
     def get_state(self) -> tuple[dict, dict]:
