@@ -29,6 +29,7 @@ from common import ROOT, SHARED, machine, markdown_table, write_section  # noqa:
 from pointface.dataset import fit_dataset, person_frames, read_fit_table, write_fit_table  # noqa: E402
 from pointface.evaluation import fit_people, open_set_protocol  # noqa: E402
 from pointface.fitting import FitOptions, FitResult  # noqa: E402
+from pointface.fitting.identity_surface import SURFACE_VERSION  # noqa: E402
 from pointface.models import load_model  # noqa: E402
 from pointface.pose import Pose  # noqa: E402
 from pointface.recognition import CLASSIFIERS, Gallery  # noqa: E402
@@ -77,7 +78,7 @@ def fused(fits, lengths=(1, 3, 6), enrolled=5):
     fold protocol above, whitened)."""
     from pointface.dataset import coefficient_matrix
     from pointface.recognition import Identifier
-    from pointface.recognition.identity import population_covariance
+    from pointface.recognition.identity import identity_space, population_covariance
 
     fits = fits.reset_index(drop=True)
     ok = (fits.status == "ok").to_numpy()
@@ -91,7 +92,8 @@ def fused(fits, lengths=(1, 3, 6), enrolled=5):
         for stranger in sorted(fits.person.unique()):
             train = enrol & (fits.person != stranger).to_numpy()
             identifier = Identifier("whitened", population_covariance=population_covariance(
-                "surface", X.shape[1], DEFAULT)).fit(X[train], fits.person[train], w[train])
+                "surface", X.shape[1], DEFAULT), space=identity_space("surface", X.shape[1], DEFAULT)
+            ).fit(X[train], fits.person[train], w[train])
             for person in sorted(fits.person.unique()):
                 probes = np.flatnonzero(ok & (~enrol | (person == stranger))
                                         & (fits.person == person).to_numpy())
@@ -122,7 +124,8 @@ def latency(people=1000, scans=7, k=104):
         path = Path(tmp) / "g.sqlite"
         g = Gallery(path)
         settings = {"model_path": "default", "model_fingerprint": "bench", "method": "gauss-newton",
-                    "components": 20, "band": "auto", "identity": "surface"}
+                    "components": 20, "band": "auto", "identity": "surface",
+                    "surface_version": SURFACE_VERSION}
         centres = rng.standard_normal((people, k))
         checks = {"inlier_share": 0.9, "robust_residual_mm": 1.0}
         for p in range(people):
@@ -130,7 +133,8 @@ def latency(people=1000, scans=7, k=104):
                      FitResult(tuple(np.zeros(20)), (), Pose(),
                                {"rmse_mm": 1.0}, {}, "gauss-newton", "m", "default", "bench",
                                {"fit_s": 0.0}, checks=checks,
-                               identity_surface=tuple(centres[p] + 0.3 * rng.standard_normal(k))))
+                               identity_surface=tuple(centres[p] + 0.3 * rng.standard_normal(k)),
+                               identity_surface_version=SURFACE_VERSION))
                     for s in range(scans)]
             g.enrol(f"person{p:04d}", fits, settings)
         probe = centres[123] + 0.3 * rng.standard_normal(k)

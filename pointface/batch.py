@@ -66,6 +66,17 @@ def read_rows(table: Path) -> list[dict]:
     return rows
 
 
+def _current(row: dict) -> bool:
+    """Whether a resumed row is as this pointface would fit it: an ok row's identity surface of
+    another version (before the version was recorded: 1) is fitted again."""
+    from .fitting.identity_surface import SURFACE_VERSION
+
+    if row.get("status") != "ok" or "s1" not in row:
+        return True
+    version = row.get("surface_version")
+    return (1 if version is None or version != version else int(version)) == SURFACE_VERSION
+
+
 def check_table_path(path: Path) -> None:
     if path.suffix.lower() not in TABLE_SUFFIXES:
         raise InputError(f"{path}: a table is .csv or .parquet")
@@ -102,7 +113,7 @@ def fit_to_table(paths, table, model_path="default", options=None, *, intrinsics
     previous = read_rows(table) if resume else []
     if not resume and journal_path(table).exists():
         journal_path(table).unlink()  # a fresh run: the old journal is not ours to continue
-    finished = {str(r["scan"]): r for r in previous if r.get("status") != "error"}
+    finished = {str(r["scan"]): r for r in previous if r.get("status") != "error" and _current(r)}
     todo = [p for p in paths if str(p) not in finished]
     try:
         torn = False

@@ -63,9 +63,7 @@ def fit_row(result, *, person: str | None = None, error: str | None = None, scan
         row.update({f"e{i + 1}": float(e) for i, e in enumerate(result.expression_coefficients)})
         row.update({f"s{i + 1}": float(h) for i, h in enumerate(result.identity_surface)})
         if result.identity_surface:  # surfaces of another definition do not compare
-            from .fitting.identity_surface import SURFACE_VERSION
-
-            row["surface_version"] = SURFACE_VERSION
+            row["surface_version"] = result.identity_surface_version
         row.update({f"rotation_{a}_deg": float(v) for a, v in zip("xyz", result.pose.rotation_deg)})
         row.update({f"translation_{a}_mm": float(v) for a, v in zip("xyz", result.pose.translation_mm)})
         row["scale"] = float(result.pose.scale)

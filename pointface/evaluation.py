@@ -119,7 +119,7 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
     from .dataset import coefficient_matrix
     from .errors import InputError
     from .recognition import CLASSIFIERS
-    from .recognition.identity import TABLE_PREFIX, population_covariance
+    from .recognition.identity import TABLE_PREFIX, identity_space, population_covariance
     from .recognition.openset import Identifier
 
     names = classifiers or list(CLASSIFIERS)
@@ -141,7 +141,8 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
         if versions != {SURFACE_VERSION}:
             found = " and ".join(str(v) for v in sorted(versions))
             raise InputError(f"the fit table's identity surfaces are of version {found}, this "
-                             f"pointface measures version {SURFACE_VERSION}: fit the scans again, "
+                             f"pointface measures version {SURFACE_VERSION}: fit the scans again "
+                             f"(`pointface fit --table TABLE --resume` refits only those rows), "
                              f"or compare the coefficients")
     weights = fits.quality.to_numpy(float) if quality_weights else np.ones(len(fits))
     if identity == "surface" and model is None:  # the packaged default, if it made the fits
@@ -154,6 +155,7 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
                              "default: pass the fitted model (model=...)")
     try:
         population = population_covariance(identity, X.shape[1], model)
+        space = identity_space(identity, X.shape[1], model)
     except ValueError as exc:
         raise InputError(str(exc)) from None
     ok_rank = fits[ok].groupby("person").cumcount().reindex(fits.index)  # frames are in order
@@ -167,7 +169,7 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
         if not train.any() or not probes.any():
             continue
         for name in names:
-            ident = Identifier(name, target_frr, population).fit(X[train], fits.person[train],
+            ident = Identifier(name, target_frr, population, space).fit(X[train], fits.person[train],
                                                                  weights[train])
             matches = ident.identify(X[probes])
             for i, m in zip(np.flatnonzero(probes), matches):

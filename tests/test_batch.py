@@ -48,6 +48,21 @@ def test_resume_keeps_finished_rows_and_fits_the_rest(people, tmp_path):
     assert len(frame) == 4 and (frame.status == "ok").sum() == 3
 
 
+def test_resume_refits_rows_of_an_older_identity_surface(people, tmp_path):
+    """A row whose identity surface is of another version (none recorded: version 1) is fitted
+    again, so that a resumed table never mixes surfaces that do not compare."""
+    from pointface.fitting.identity_surface import SURFACE_VERSION
+
+    table = tmp_path / "fits.csv"
+    first = str(people / "alice" / "1.png")
+    old = {"scan": first, "person": "alice", "status": "ok", "quality": 0.123, "a1": 9.0, "s1": 1.0}
+    journal_path(table).write_text(json.dumps(old) + "\n")
+    out = CliRunner().invoke(cli, ["fit", first, "--table", str(table), "--resume", "-q"])
+    assert out.exit_code == 0, out.output
+    row = pd.read_csv(table).set_index("scan").loc[first]
+    assert row.quality != 0.123 and row.surface_version == SURFACE_VERSION
+
+
 def test_many_scans_without_a_table_and_the_exit_codes(people, tmp_path):
     runner = CliRunner()
     out = runner.invoke(cli, ["fit", str(people / "alice" / "1.png"), str(people / "bob" / "3.png")])

@@ -7,7 +7,7 @@ import pytest
 
 from pointface.errors import GalleryError
 from pointface.fitting import FitOptions, FitResult, fit
-from pointface.fitting.identity_surface import surface_layout
+from pointface.fitting.identity_surface import SURFACE_VERSION, surface_layout
 from pointface.pose import Pose
 from pointface.recognition import Gallery
 
@@ -29,7 +29,7 @@ def _true_heights(model, alpha, extra=0.0):
     return layout.cell_heights(np.sum(layout.mean_normals * (shape - layout.mean), axis=1) + extra)
 
 
-def _cell_means(layout, values):
+def _plain_cell_means(layout, values):
     return (np.bincount(layout.cells, values, layout.n_cells)
             / np.bincount(layout.cells, minlength=layout.n_cells))
 
@@ -49,10 +49,24 @@ def test_a_face_moved_a_little_keeps_its_surface(default_model):
     def heights(points):
         return np.sum(layout.mean_normals * (points - layout.mean), axis=1)
 
-    plain = np.abs(_cell_means(layout, heights(moved)) - _cell_means(layout, heights(shape)))
+    plain = np.abs(_plain_cell_means(layout, heights(moved)) - _plain_cell_means(layout, heights(shape)))
     kept = np.abs(layout.cell_heights(heights(moved)) - layout.cell_heights(heights(shape)))
     assert np.percentile(plain, 90) > 3.0, plain.max()  # the motion does move the cells
     assert np.percentile(kept, 90) < 0.3 and kept.max() < 1.0, (np.percentile(kept, 90), kept.max())
+
+
+def test_the_population_of_surfaces_has_no_rigid_part(default_model):
+    """The gate's population covariance is made of surfaces like the fits' (the rigid part out),
+    and the space it is compared in is what the rigid part leaves."""
+    from pointface.fitting.identity_surface import rigid_motion, surface_population_covariance
+
+    layout = surface_layout(default_model)
+    rigid = rigid_motion(layout.mean - default_model.mean[default_model.nose_tip], layout.mean_normals,
+                         layout.cells, layout.n_cells)
+    population = surface_population_covariance(default_model)
+    assert np.abs(population @ rigid).max() < 1e-9 * np.abs(population).max()
+    assert layout.space.shape == (layout.n_cells, layout.n_cells - 6)
+    assert np.abs(layout.space.T @ rigid).max() < 1e-9
 
 
 @pytest.mark.parametrize("rotation", [(0.0, 30.0, 0.0), (-20.0, -25.0, 15.0)])
@@ -96,7 +110,7 @@ def test_the_surface_measures_what_the_model_cannot_make(default_model):
     result = fit(preprocess(DepthMap(check_depth_map(depth), KINECT_V1)), m, FitOptions(components=20))
     assert result.ok, result.reasons
     layout = surface_layout(m)
-    bump_cells = _cell_means(layout, bump[layout.vertices])
+    bump_cells = _plain_cell_means(layout, bump[layout.vertices])
     truth = _true_heights(m, alpha, bump[layout.vertices])
     measured = np.asarray(result.identity_surface)
     model_only = _true_heights(m, result.shape_coefficients)
@@ -129,11 +143,13 @@ def _result(surface=(), coefficients=(1.0, 2.0, 3.0)):
     return FitResult(tuple(coefficients), (), Pose(), {"relative_error_percent": 1.0}, {},
                      "gauss-newton", "m", "default", "abc", {"fit_s": 0.1},
                      checks={"inlier_share": 0.9, "robust_residual_mm": 1.0},
-                     identity_surface=tuple(surface))
+                     identity_surface=tuple(surface),
+                     identity_surface_version=SURFACE_VERSION if surface else 0)
 
 
 SETTINGS = {"model_path": "default", "model_fingerprint": "abc", "method": "gauss-newton",
-            "components": 3, "band": "auto", "intrinsics": "auto", "identity": "surface"}
+            "components": 3, "band": "auto", "intrinsics": "auto", "identity": "surface",
+            "surface_version": SURFACE_VERSION}
 
 
 def test_a_surface_gallery_compares_surfaces_and_refuses_fits_without_one(tmp_path):
@@ -146,6 +162,10 @@ def test_a_surface_gallery_compares_surfaces_and_refuses_fits_without_one(tmp_pa
     assert "s4" in g.to_frame().columns
     with pytest.raises(GalleryError, match="c.png: not enrolled: no identity surface"):
         g.enrol("bob", [("c.png", "h3", _result())], SETTINGS)
+    old = FitResult.from_dict({**_result([1, 2, 3, 6]).to_dict(), "identity_surface_version": None})
+    assert old.identity_surface_version == 1  # JSON written before versions were recorded
+    with pytest.raises(GalleryError, match="d.png: not enrolled: an identity surface of version 1"):
+        g.enrol("bob", [("d.png", "h4", old)], SETTINGS)
     with pytest.raises(GalleryError, match="identity surface, not coefficients"):
         g.enrol("bob", [("c.png", "h3", _result([1, 2, 3, 6]))], {**SETTINGS, "identity": "coefficients"})
 
@@ -216,12 +236,21 @@ def test_a_gallery_of_older_identity_surfaces_is_refused_with_one_line(tmp_path)
     """Surfaces of another definition do not compare: the gallery says so instead of answering."""
     from pointface.fitting.identity_surface import SURFACE_VERSION
 
-    g = Gallery(tmp_path / "g.sqlite")
-    g.enrol("alice", [("a.png", "h1", _result([1, 2, 3, 4]))],
-            {**SETTINGS, "surface_version": SURFACE_VERSION - 1})
-    with pytest.raises(GalleryError, match=f"identity surfaces of version {SURFACE_VERSION - 1}, "
-                                           f"this pointface measures version {SURFACE_VERSION}"):
+    from dataclasses import replace
+
+    g = Gallery(tmp_path / "g.sqlite")  # as an older pointface wrote it
+    older = replace(_result([1, 2, 3, 4]), identity_surface_version=SURFACE_VERSION - 1)
+    g.enrol("alice", [("a.png", "h1", older)], {**SETTINGS, "surface_version": SURFACE_VERSION - 1})
+    message = f"identity surfaces of version {SURFACE_VERSION - 1}, this pointface measures version"
+    with pytest.raises(GalleryError, match=message):
         g.check_settings({**SETTINGS, "surface_version": SURFACE_VERSION})
+    with pytest.raises(GalleryError, match=message):  # from Python, without the CLI's checks
+        g.identifier("whitened", 0.05)
+    unversioned = Gallery(tmp_path / "u.sqlite")  # surfaces enrolled before versions: version 1
+    unversioned.enrol("alice", [("a.png", "h1", older)],
+                      {k: v for k, v in SETTINGS.items() if k != "surface_version"})
+    with pytest.raises(GalleryError, match="identity surfaces of version 1,"):
+        unversioned.check_settings({**SETTINGS, "surface_version": SURFACE_VERSION})
 
 
 def test_a_fit_table_of_older_identity_surfaces_is_refused():
@@ -237,3 +266,6 @@ def test_a_fit_table_of_older_identity_surfaces_is_refused():
                           "quality": 1.0, "s1": [1.0, 2.0], "s2": [0.5, 0.1]})
     with pytest.raises(InputError, match=f"version 1, this pointface measures version {SURFACE_VERSION}"):
         open_set_protocol(table)
+    mixed = table.assign(surface_version=[SURFACE_VERSION, np.nan])
+    with pytest.raises(InputError, match=f"version 1 and {SURFACE_VERSION}"):
+        open_set_protocol(mixed)

@@ -81,6 +81,31 @@ def test_gate_threshold_is_calibrated_to_the_target_false_rejection():
     assert 0.02 <= rejected <= 0.25
 
 
+def test_directions_no_identity_has_add_no_evidence():
+    """Identity surfaces have 6 directions (the rigid part) in which every one of them is 0.
+    Given the space they live in, the gate judges them as if those directions did not exist;
+    without it "anyone" would be widened there and every evidence gain a constant."""
+    X, y = _people(n_people=5, n_scans=8, noise=0.3, seed=7)
+    train = np.tile(np.arange(8) < 5, 5)
+    rng = np.random.default_rng(1)
+    H = rng.normal(0, 1, (X.shape[1], 4))
+    population = H @ H.T  # of a lower rank than the space, like a model's
+    padded = np.concatenate([X, np.zeros((len(X), 6))], axis=1)
+    padded_population = np.zeros((16, 16))
+    padded_population[:10, :10] = population
+    space = np.eye(16)[:, :10]
+    plain = Identifier("whitened", population_covariance=population).fit(X[train], y[train])
+    given = Identifier("whitened", population_covariance=padded_population, space=space).fit(
+        padded[train], y[train])
+    np.testing.assert_allclose(given.evidence(padded[~train]), plain.evidence(X[~train]), atol=1e-6)
+    assert given.threshold_ == pytest.approx(plain.threshold_, abs=1e-6)
+    assert given.n_features_in_ == 16
+    restored = Identifier.from_state(*given.get_state())
+    np.testing.assert_allclose(restored.evidence(padded[~train]), given.evidence(padded[~train]))
+    with pytest.raises(ValueError, match="orthonormal"):
+        Identifier("whitened", space=2 * space).fit(padded[train], y[train])
+
+
 def test_fused_frames_answer_once():
     X, y = _people(noise=0.4)
     identifier = Identifier("whitened").fit(X[::2], y[::2])

@@ -156,11 +156,12 @@ def _fit_face(face, model, options, pose_start, range_mm, progress, common, star
                          reasons=("the fit produced NaN or infinite values",), **common)
     metrics = problem.metrics(pose, alpha, beta)
     status, reasons, checks = assess(problem, pose, alpha, beta, icp_info["icp_fitness"], metrics)
-    surface = ()
+    surface, surface_version = (), 0
     if status == STATUS_OK:  # what recognition compares (identity_surface.py); only of a face
-        from .identity_surface import identity_surface
+        from .identity_surface import SURFACE_VERSION, identity_surface
 
         surface = tuple(float(h) for h in identity_surface(problem.surface, model, pose, alpha, beta))
+        surface_version = SURFACE_VERSION
     if nose_cue:
         checks["nose_cue_distance_mm"] = metrics.pop("landmark_error_mm", None)
         initial.pop("landmark_error_mm", None)
@@ -170,7 +171,7 @@ def _fit_face(face, model, options, pose_start, range_mm, progress, common, star
         pose=pose, metrics=metrics, initial_metrics=initial,
         timings={"fit_s": time.perf_counter() - start, "localise_s": located_s},
         convergence=convergence, status=status, reasons=reasons, checks=checks,
-        identity_surface=surface, **common)
+        identity_surface=surface, identity_surface_version=surface_version, **common)
 
 
 def fitted_mesh(result: FitResult, model: MorphableModel) -> tuple[np.ndarray, np.ndarray]:

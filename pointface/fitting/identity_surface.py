@@ -64,6 +64,7 @@ class SurfaceLayout:
     mean_normals: np.ndarray  # (m, 3) its unit normals
     normals: VertexNormals    # of the whole mesh (the fitted instance's)
     without_rigid: np.ndarray  # (n_cells, n_cells) projection off the heights a rigid motion makes
+    space: np.ndarray          # (n_cells, n_cells - 6) orthonormal basis of what it leaves
 
     def cell_heights(self, heights: np.ndarray) -> np.ndarray:
         """Per-vertex heights (m,) or (m, j) -> the identity surface's cells (n_cells,) or
@@ -87,14 +88,16 @@ def surface_layout(model: MorphableModel) -> SurfaceLayout:
     mean_normals = normals(model.mean)[use]
     rigid = rigid_motion(rel[use], mean_normals, cells, n_cells)
     without_rigid = np.eye(n_cells) - rigid @ np.linalg.pinv(rigid) if n_cells else np.eye(0)
+    values, vectors = np.linalg.eigh(without_rigid)
     return SurfaceLayout(vertices=use, cells=cells, n_cells=n_cells, mean=model.mean[use],
-                         mean_normals=mean_normals, normals=normals, without_rigid=without_rigid)
+                         mean_normals=mean_normals, normals=normals, without_rigid=without_rigid,
+                         space=vectors[:, values > 0.5])
 
 
 def rigid_motion(points: np.ndarray, normals: np.ndarray, cells: np.ndarray, n_cells: int) -> np.ndarray:
-    """(n_cells, 6): how the cells' mean heights change with a small rotation about each axis
-    (per radian, about the nose tip: `points` are relative to it) and a translation along each
-    (per mm) of the surface: a height along normal n moves by n . (w x p + t)."""
+    """(n_cells, 6): how the cells' mean heights change when the surface turns a little about
+    each axis (per radian, about the nose tip: `points` are relative to it) and moves along each
+    (per mm): a point p with normal n rises by n . (w x p + t)."""
     turns = np.stack([np.sum(normals * np.cross(axis, points), axis=1) for axis in np.eye(3)], axis=1)
     return _cell_means(cells, n_cells, np.concatenate([turns, normals], axis=1))
 

@@ -79,6 +79,7 @@ class FitResult:
     localisation: dict = field(default_factory=dict)
     camera: dict = field(default_factory=dict)
     identity_surface: tuple = ()
+    identity_surface_version: int = 0  # identity_surface.SURFACE_VERSION that measured it; 0: none
 
     @property
     def ok(self) -> bool:
@@ -114,6 +115,7 @@ class FitResult:
             "localisation": self.localisation,
             "camera": self.camera,
             "identity_surface_mm": list(self.identity_surface),
+            "identity_surface_version": self.identity_surface_version,
         })
 
     def to_open3d(self, model):
@@ -134,7 +136,9 @@ class FitResult:
                    d["model"]["fingerprint"], d["timings"], d.get("convergence", {}),
                    d.get("scan", ""), d.get("status", "ok"), tuple(d.get("reasons", ())),
                    d.get("checks", {}), d.get("localisation", {}), d.get("camera", {}),
-                   tuple(d.get("identity_surface_mm") or ()))
+                   tuple(d.get("identity_surface_mm") or ()),
+                   # JSON written before versions were recorded holds version 1 surfaces
+                   int(d.get("identity_surface_version") or (1 if d.get("identity_surface_mm") else 0)))
 
 
 def describe_failure(result: FitResult) -> str:

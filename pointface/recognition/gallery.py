@@ -340,12 +340,8 @@ class Gallery:
                                f"({stored['model_fingerprint']}), not {settings.get('model_path')} "
                                f"({settings.get('model_fingerprint')}); pass --model "
                                f"{stored['model_path']}{hint}")
-        if "surface_version" in stored and "surface_version" in settings \
-                and stored["surface_version"] != settings["surface_version"]:
-            raise GalleryError(f"{self.path}: the gallery holds identity surfaces of version "
-                               f"{stored['surface_version']}, this pointface measures version "
-                               f"{settings['surface_version']}: enrol the people again into a new "
-                               f"gallery (`pointface gallery show PERSON` lists their scans)")
+        if "surface_version" in settings:
+            self._check_surface_version(settings["surface_version"])
         for key, option in (("method", "--method"), ("components", "--components"),
                             ("band", "--band/--near/--far"), ("intrinsics", "--intrinsics"),
                             ("model_landmarks", "--model-landmarks")):
@@ -527,8 +523,8 @@ class Gallery:
                 except Exception:  # noqa: BLE001 - whatever is wrong with it, retraining is safe
                     pass  # a damaged cache is retrained, never a dead end
         X, y, w = self.samples()
-        identifier = Identifier(classifier, target_frr,
-                                self._population_covariance(X.shape[1], model)).fit(X, y, sample_weight=w)
+        population, space = self._population(X.shape[1], model)
+        identifier = Identifier(classifier, target_frr, population, space).fit(X, y, sample_weight=w)
         if not self.readonly:
             params, arrays = identifier.get_state()
             buffer = io.BytesIO()
@@ -544,10 +540,26 @@ class Gallery:
         return identifier
 
 
-    def _population_covariance(self, k: int, model):
-        from .identity import population_covariance
+    def _check_surface_version(self, version: int):
+        """GalleryError unless the gallery's identity surfaces are of `version` (a gallery of
+        surfaces that recorded none holds version 1)."""
+        stored = self.settings()
+        if self.identity() != "surface" or not stored:
+            return
+        held = stored.get("surface_version") or 1
+        if held != version:
+            raise GalleryError(f"{self.path}: the gallery holds identity surfaces of version {held}, "
+                               f"this pointface measures version {version}: enrol the people again "
+                               f"into a new gallery (`pointface gallery show PERSON` lists their scans)")
+
+    def _population(self, k: int, model):
+        """The gate's population covariance and the identities' space (identity.py)."""
+        from ..fitting.identity_surface import SURFACE_VERSION
+        from .identity import identity_space, population_covariance
 
         identity = self.identity()
+        if identity == "surface":
+            self._check_surface_version(SURFACE_VERSION)
         if identity == "surface" and model is None:
             from ..errors import PointfaceError
             from ..models import load_model
@@ -562,7 +574,7 @@ class Gallery:
                 raise GalleryError(f"{self.path}: {settings['model_path']} is not the model the "
                                    "gallery was fitted with (its fingerprint differs)")
         try:
-            return population_covariance(identity, k, model)
+            return population_covariance(identity, k, model), identity_space(identity, k, model)
         except ValueError as exc:
             raise GalleryError(f"{self.path}: {exc}") from None
 
@@ -590,6 +602,9 @@ def _unfit_reason(result, settings) -> str | None:
             return "no identity surface (a fit made before pointface measured it)"
         if not all(math.isfinite(h) for h in result.identity_surface):
             return "an identity surface that is not finite"
+        if settings.get("surface_version") not in (None, result.identity_surface_version):
+            return (f"an identity surface of version {result.identity_surface_version}, the "
+                    f"gallery's are version {settings['surface_version']} (fit the scan again)")
     return None
 
 

@@ -41,3 +41,19 @@ def population_covariance(identity: str, k: int, model=None) -> np.ndarray:
     if cov.shape != (k, k):
         raise ValueError(f"the model's identity surface has {len(cov)} cells, not {k}")
     return cov
+
+
+def identity_space(identity: str, k: int, model=None) -> np.ndarray | None:
+    """The space identities of `identity` live in, as (k, r) orthonormal columns, for the
+    Identifier's `space`: identity surfaces have their rigid part taken out (6 directions no
+    surface has); None for coefficients (all of it)."""
+    if identity == "coefficients":
+        return None
+    if model is None:
+        raise ValueError("the space of identity surfaces needs the model")
+    from ..fitting.identity_surface import surface_layout
+
+    space = surface_layout(model).space
+    if len(space) != k:
+        raise ValueError(f"the model's identity surface has {len(space)} cells, not {k}")
+    return space

@@ -32,7 +32,7 @@ still reported with every answer.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -72,13 +72,19 @@ class Identifier:
     population_covariance : (k, k) covariance of identities in the population (B above); None:
         the identity matrix, right for shape coefficients in sigmas
         (`identity.population_covariance` gives it for a model and identity)
+    space : (k, r) orthonormal columns spanning the space the identities live in, when it is
+        smaller than k (identity surfaces have their rigid part taken out:
+        `identity.identity_space`); everything is compared in its coordinates. None: all of it.
+        Without it the directions no identity has would add a constant to every evidence
+        ("anyone" is widened there, a person is not): about +8 nats for identity surfaces.
     """
 
     def __init__(self, classifier: str = "whitened", target_frr: float = DEFAULT_FRR,
-                 population_covariance=None):
+                 population_covariance=None, space=None):
         self.classifier = classifier
         self.target_frr = target_frr
         self.population_covariance = population_covariance
+        self.space = space
 
     def fit(self, X, y, sample_weight=None) -> "Identifier":
         X = np.asarray(X, float)
@@ -88,6 +94,9 @@ class Identifier:
                       else np.asarray(self.population_covariance, float))
         if population.shape != (k, k) or not np.all(np.isfinite(population)):
             raise ValueError(f"population_covariance must be a finite ({k}, {k}) matrix")
+        self.space_ = None if self.space is None else _checked_space(self.space, k)
+        if self.space_ is not None:
+            X, population = X @ self.space_, self.space_.T @ population @ self.space_
         self.classifier_ = make_classifier(self.classifier).fit(X, y, sample_weight=sample_weight)
         self.gate_ = WhitenedDistanceClassifier().fit(X, y, sample_weight=sample_weight)
         w = np.ones(len(X)) if sample_weight is None else np.asarray(sample_weight, float)
@@ -113,21 +122,30 @@ class Identifier:
 
     @property
     def n_features_in_(self) -> int:
-        return int(self.classifier_.n_features_in_)
+        """The length of the identity vectors it takes (before `space`)."""
+        return int(self.classifier_.n_features_in_ if self.space_ is None else len(self.space_))
+
+    def _coordinates(self, X) -> np.ndarray:
+        X = np.atleast_2d(np.asarray(X, float))
+        return X if self.space_ is None else X @ self.space_
 
     def gate_distances(self, X) -> np.ndarray:
         """(n, n_classes): each row's whitened distance to each person, corrected for the size
         of the person's mean (within-person sigmas per value)."""
-        return self.gate_.distances(np.atleast_2d(X)) / np.sqrt(1 + 1 / self.gate_.counts_)
+        return self._gate_distances(self._coordinates(X))
 
-    def evidence(self, X, distances=None) -> np.ndarray:
+    def _gate_distances(self, Z) -> np.ndarray:
+        return self.gate_.distances(Z) / np.sqrt(1 + 1 / self.gate_.counts_)
+
+    def evidence(self, X) -> np.ndarray:
         """(n, n_classes): the gate's log-likelihood ratio of each row being each person rather
-        than anyone (higher: more evidence for the person). `distances`: X's gate_distances,
-        when the caller has them already."""
-        X = np.atleast_2d(np.asarray(X, float))
+        than anyone (higher: more evidence for the person)."""
+        Z = self._coordinates(X)
+        return self._evidence(Z, self._gate_distances(Z))
+
+    def _evidence(self, X, distances) -> np.ndarray:
+        """evidence() of rows already in the space's coordinates, with their gate distances."""
         k = X.shape[1]
-        if distances is None:
-            distances = self.gate_distances(X)
         inflation = 1 + 1 / self.gate_.counts_
         person = -0.5 * (k * np.log(inflation) + self._within_logdet + k * distances ** 2)
         offset = X - self.population_mean_
@@ -138,11 +156,11 @@ class Identifier:
     def identify(self, X, threshold: float | None = None) -> list[Match]:
         """The answer for each row of X: the best match, or unknown when the evidence for it is
         below the threshold."""
-        X = np.atleast_2d(np.asarray(X, float))
+        Z = self._coordinates(X)
         limit = self.threshold_ if threshold is None else float(threshold)
-        scores = self.classifier_.class_scores(X)
-        distances = self.gate_distances(X)
-        evidence = self.evidence(X, distances)
+        scores = self.classifier_.class_scores(Z)
+        distances = self._gate_distances(Z)
+        evidence = self._evidence(Z, distances)
         index = {c: i for i, c in enumerate(self.gate_.classes_)}
         out = []
         for row, distance_row, evidence_row in zip(scores, distances, evidence):
@@ -164,9 +182,8 @@ class Identifier:
         frames being several (frames of one sequence are not independent), and none is given
         away: the mean identity judged like one frame looked closer to everyone, so a fused
         stranger was accepted more often than a single frame (kinect2-faces, 6 frames: strangers
-        rejected 57.4 % that way, 98.1 % by the mean evidence; BENCHMARKS.md "Recognition")."""
-        from dataclasses import replace
-
+        rejected 57.4 % that way, 98.1 % by the mean evidence; BENCHMARKS.md "Recognition").
+        The answer's `distance` and `score` are the mean identity's, its `evidence` the mean."""
         X = np.atleast_2d(np.asarray(X, float))
         w = np.ones(len(X)) if sample_weight is None else np.asarray(sample_weight, float)
         answer = self.identify(np.average(X, axis=0, weights=w)[None], threshold)[0]
@@ -186,6 +203,8 @@ class Identifier:
                   **{f"gate.{k}": v for k, v in gate_arrays.items()}, "genuine": self.genuine_,
                   "population": self.population_, "population_mean": self.population_mean_,
                   "within": self.within_}
+        if self.space_ is not None:
+            arrays["space"] = self.space_
         return params, arrays
 
     @classmethod
@@ -218,6 +237,9 @@ class Identifier:
             if np.linalg.eigvalsh((self.population_ + self.population_.T) / 2).min() < -1e-9 * max(
                     1.0, float(np.abs(self.population_).max())):
                 raise ValueError("the population covariance is not positive semi-definite")
+            self.space_ = None if "space" not in arrays else _checked_space(arrays["space"], None)
+            if self.space_ is not None and self.space_.shape[1] != k:
+                raise ValueError("the space does not match the arrays")
             self.population_covariance = self.population_
             self._prepare()
         except (KeyError, TypeError, ValueError, np.linalg.LinAlgError) as exc:
@@ -225,6 +247,16 @@ class Identifier:
         if list(self.gate_.classes_) != list(self.classifier_.classes_) or not np.isfinite(self.threshold_):
             raise ValueError("not a stored identifier (inconsistent)")
         return self
+
+
+def _checked_space(space, k) -> np.ndarray:
+    """`space` as a float array with k rows (any when k is None) of orthonormal columns."""
+    space = np.asarray(space, float)
+    if (space.ndim != 2 or (k is not None and len(space) != k) or space.shape[1] > len(space)
+            or not np.all(np.isfinite(space))
+            or not np.allclose(space.T @ space, np.eye(space.shape[1]), atol=1e-8)):
+        raise ValueError(f"space must be a ({k if k is not None else 'k'}, r) matrix of orthonormal columns")
+    return space
 
 
 def _within(X, y, w) -> np.ndarray:
