@@ -21,7 +21,7 @@ every height about the nose. So the surface is measured modulo a small rigid mot
 the cells' heights that a rotation and a translation of the mean face would make (`rigid_motion`,
 6 of the 104 directions) is taken out. On kinect2-faces, real frames at 25-35 deg of pitch were
 most of the falsely rejected ones; with the rigid part out, detection at 5 % false acceptance
-(DIR) rose 58.4 -> 73.8 % and the strangers rejected 74.6 -> 87.5 % (rank-1 97.3 -> 97.5 %).
+(DIR) rose 58.4 -> 73.7 % and the strangers rejected 74.6 -> 87.1 % (rank-1 97.3 -> 97.5 %).
 
 Measured on kinect2-faces (BENCHMARKS.md "Recognition"): the whitened classifier names 97.5 %
 of the frames right from the identity surface, 83.2 % from the coefficients.

@@ -25,7 +25,7 @@ MIN_GENUINE_FOR_QUANTILE of them it is no higher than 0 (as likely c as anyone).
 Measured on kinect2-faces (session 8, the same version-1 identity surfaces, BENCHMARKS.md
 "Recognition"): against the whitened distance to the claimed person alone, detection at 5 %
 false acceptance (DIR) 53.0 -> 58.4 %, and at the same 14.5 % of genuine probes rejected,
-strangers rejected 43.7 -> 74.6 %. (Version 2 surfaces, session 9: DIR 73.8 %.)
+strangers rejected 43.7 -> 74.6 %. (Version 2 surfaces, session 9: DIR 73.7 %.)
 
 The whitened distance to the claimed person (in within-person standard deviations per value) is
 still reported with every answer.
