@@ -188,9 +188,10 @@ def main():
                   f"{100 * single.strangers_rejected:.1f} % of the stranger's frames rejected, "
                   f"{100 * single.false_rejection:.1f} % of the person's own frames rejected.", "",
                   "DET curves: `benchmarks/recognition.png`.", "",
-                  "Fused probes (`identify --fuse`): consecutive probe frames of one person, "
-                  "their quality-weighted mean identity judged like one probe (no credit taken "
-                  "for the frames being several, so a fused stranger also comes closer):", "",
+                  "Fused probes (`identify --fuse`): consecutive probe frames of one person; the "
+                  "classifier judges their quality-weighted mean identity, the gate their mean "
+                  "evidence against the single-frame limit (no credit taken for the frames being "
+                  "several):", "",
                   markdown_table(fused(fits)), ""]
         print("\n".join(lines), flush=True)
     default = DEFAULT
