@@ -40,18 +40,33 @@ CAMERAS = {"kinect-v1": KINECT_V1, "kinect-v2": KINECT_V2}
 
 def surface_rms(truth_model, truth, fitted_model, result) -> float:
     """RMS distance (mm) from the true inner face (camera frame) to the fitted mesh."""
-    import open3d as o3d
-
     idx = np.flatnonzero(truth_model.regions["inner_face"])
     true_pts = Pose.from_dict(truth["pose"]).apply(
         truth_model.instance(truth["shape_coefficients"], vertices=idx))
     fitted = result.pose.apply(fitted_model.instance(result.shape_coefficients))
-    tri = fitted_model.triangles[np.isin(fitted_model.triangles,
-                                         np.flatnonzero(fitted_model.regions["crop"])).all(axis=1)]
+    return _rms_to_mesh(true_pts, fitted, fitted_model)
+
+
+def span_floor_rms(model, truth, components) -> float:
+    """The best a fit with the first `components` modes can do for a face of `model`: RMS
+    distance (mm) from the true inner face to the least-squares approximation of its vertices
+    by those modes (noise-free, pose known)."""
+    idx = np.flatnonzero(model.regions["inner_face"])
+    shape = model.instance(truth["shape_coefficients"], vertices=idx)
+    block = (model.component_block(components, idx) * model.sigma[:components]).reshape(-1, components)
+    alpha, *_ = np.linalg.lstsq(block, (shape - model.mean[idx]).ravel(), rcond=None)
+    return _rms_to_mesh(shape, model.instance(alpha), model)
+
+
+def _rms_to_mesh(points, vertices, model) -> float:
+    """RMS distance (mm) from points to the model's crop triangles on `vertices`."""
+    import open3d as o3d
+
+    tri = model.triangles[np.isin(model.triangles, np.flatnonzero(model.regions["crop"])).all(axis=1)]
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(fitted.astype(np.float32)),
+    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)),
                         o3d.core.Tensor(tri.astype(np.uint32)))
-    d = scene.compute_distance(o3d.core.Tensor(true_pts.astype(np.float32))).numpy()
+    d = scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
     return float(np.sqrt(np.mean(d ** 2)))
 
 
@@ -91,6 +106,8 @@ def run_faces(truth_name, truth_model, fit_name, fit_model, n, seed0, components
                 row["shape_rmse_mm"] = shape_rmse(fit_model, result.shape_coefficients,
                                                   truth["shape_coefficients"])
             row["surface_rms_mm"] = surface_rms(truth_model, truth, fit_model, result)
+        if truth_model is fit_model and components < truth_model.n_components:
+            row["span_floor_rms_mm"] = span_floor_rms(truth_model, truth, components)
         rows.append(row)
         print(f"{truth_name}->{fit_name} {i:3d} {camera} yaw {row['yaw_abs_deg']:4.0f} "
               f"z {row['nose_depth_mm']:5.0f} {result.status:11s} rmse {row.get('shape_rmse_mm', np.nan):5.2f} "
@@ -166,7 +183,10 @@ def main():
                           "ok": len(ok), "median surface RMS mm": round(float(ok.surface_rms_mm.median()), 2),
                           "in-span": f"{inspan.faces.iloc[0]} ({len(ok_in)} ok)",
                           "in-span median surface RMS mm": round(float(ok_in.surface_rms_mm.median()), 2),
-                          "ratio": round(float(ok.surface_rms_mm.median() / ok_in.surface_rms_mm.median()), 2)})
+                          "ratio": round(float(ok.surface_rms_mm.median() / ok_in.surface_rms_mm.median()), 2),
+                          "best approximation by the fitted modes, median mm": (
+                              round(float(ok.span_floor_rms_mm.median()), 2)
+                              if "span_floor_rms_mm" in ok else "")})
     nonface = run_non_faces(load_model("default"), 2 if args.quick else 10)
     nonface.to_csv(out / "hard_sim_non_faces.csv", index=False)
     nf = nonface.groupby("kind").agg(frames=("status", "size"),
@@ -190,6 +210,9 @@ def main():
             + "\n\n".join(sections)
             + "\n\n### Faces outside the fitted model's span (surface distance)\n\n"
             + markdown_table(pd.DataFrame(span_rows))
+            + "\n\nThe last column is a floor: the true face's inner vertices approximated by least "
+            "squares with the fitted modes alone (no noise, the pose known), as RMS distance to that "
+            "surface; no fit with those modes can be expected below it."
             + "\n\n### Frames without a face (the packaged default model)\n\n" + markdown_table(nf) + "\n")
     print(text)
     write_section("hard-sim", text)
