@@ -113,8 +113,8 @@ def fit_to_table(paths, table, model_path="default", options=None, *, intrinsics
     previous = read_rows(table) if resume else []
     if not resume and journal_path(table).exists():
         journal_path(table).unlink()  # a fresh run: the old journal is not ours to continue
-    finished = {str(r["scan"]): r for r in previous if r.get("status") != "error" and _current(r)}
-    todo = [p for p in paths if str(p) not in finished]
+    finished = {str(r["scan"]): r for r in previous if r.get("status") != "error"}
+    todo = [p for p in paths if str(p) not in finished or not _current(finished[str(p)])]
     try:
         torn = False
         if journal_path(table).exists():  # a killed run may have left half a line: end it first

@@ -225,7 +225,8 @@ def cli():
               help="Many scans: write one row per scan (status, pose, coefficients, checks, "
                    "timings, camera) to this .csv or .parquet table.")
 @click.option("--resume", is_flag=True,
-              help="With --table: keep the rows already there and fit only the other scans.")
+              help="With --table: keep the rows already there and fit only the other scans "
+                   "(and rows whose identity surface is of an older version).")
 @click.option("--person-from-folder", is_flag=True,
               help="With --table: fill the person column with each scan's folder name.")
 @click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,

@@ -142,7 +142,7 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
             found = " and ".join(str(v) for v in sorted(versions))
             raise InputError(f"the fit table's identity surfaces are of version {found}, this "
                              f"pointface measures version {SURFACE_VERSION}: fit the scans again "
-                             f"(`pointface fit --table TABLE --resume` refits only those rows), "
+                             f"(`pointface fit SCANS... --table TABLE --resume` refits only those rows), "
                              f"or compare the coefficients")
     weights = fits.quality.to_numpy(float) if quality_weights else np.ones(len(fits))
     if identity == "surface" and model is None:  # the packaged default, if it made the fits

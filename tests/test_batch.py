@@ -56,11 +56,13 @@ def test_resume_refits_rows_of_an_older_identity_surface(people, tmp_path):
     table = tmp_path / "fits.csv"
     first = str(people / "alice" / "1.png")
     old = {"scan": first, "person": "alice", "status": "ok", "quality": 0.123, "a1": 9.0, "s1": 1.0}
-    journal_path(table).write_text(json.dumps(old) + "\n")
+    other = {**old, "scan": "elsewhere.png"}  # not in this run: kept as it is
+    journal_path(table).write_text(json.dumps(old) + "\n" + json.dumps(other) + "\n")
     out = CliRunner().invoke(cli, ["fit", first, "--table", str(table), "--resume", "-q"])
     assert out.exit_code == 0, out.output
-    row = pd.read_csv(table).set_index("scan").loc[first]
-    assert row.quality != 0.123 and row.surface_version == SURFACE_VERSION
+    frame = pd.read_csv(table).set_index("scan")
+    assert frame.loc[first, "quality"] != 0.123 and frame.loc[first, "surface_version"] == SURFACE_VERSION
+    assert frame.loc["elsewhere.png", "quality"] == 0.123
 
 
 def test_many_scans_without_a_table_and_the_exit_codes(people, tmp_path):

@@ -144,7 +144,7 @@ def _result(surface=(), coefficients=(1.0, 2.0, 3.0)):
                      "gauss-newton", "m", "default", "abc", {"fit_s": 0.1},
                      checks={"inlier_share": 0.9, "robust_residual_mm": 1.0},
                      identity_surface=tuple(surface),
-                     identity_surface_version=SURFACE_VERSION if surface else 0)
+                     identity_surface_version=SURFACE_VERSION if len(surface) else 0)
 
 
 SETTINGS = {"model_path": "default", "model_fingerprint": "abc", "method": "gauss-newton",
@@ -232,10 +232,40 @@ def test_a_cached_identifier_that_is_not_one_pointface_wrote_is_retrained(tmp_pa
             classifier_from_state(json.loads(json.dumps(bad_params)), bad_arrays)
 
 
+def test_a_surface_gallery_compares_in_the_surfaces_space_also_from_its_cache(tmp_path, default_model):
+    """The gallery's identifier compares surfaces without their rigid directions (98 of the
+    default model's 104), when trained and when read back from the cache; a cached identifier
+    without that space (as pointface cached them before) is retrained, not used."""
+    import io
+    import json
+    from dataclasses import replace
+
+    rng = np.random.default_rng(3)
+    n = surface_layout(default_model).n_cells
+    settings = {**SETTINGS, "model_fingerprint": default_model.fingerprint, "components": 3}
+    g = Gallery(tmp_path / "g.sqlite")
+    for person in ("alice", "bob"):
+        centre = rng.normal(0, 2, n)
+        fits = [replace(_result(centre + rng.normal(0, 0.3, n)), model_fingerprint=default_model.fingerprint)
+                for _ in range(4)]
+        g.enrol(person, [(f"{person}{i}.png", f"{person}{i}", fit) for i, fit in enumerate(fits)], settings)
+    assert g.identifier("whitened", 0.05, default_model).space_.shape == (n, n - 6)
+    assert g.identifier("whitened", 0.05, default_model).space_.shape == (n, n - 6)  # cached
+    params, arrays = g.identifier("whitened", 0.05, default_model).get_state()
+    arrays.pop("space")  # a state written before surfaces had their space
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    g.db.execute("UPDATE identifiers SET params = ?, arrays = ? WHERE name = 'whitened'",
+                 (json.dumps(params), buffer.getvalue()))
+    g.db.commit()
+    assert g.identifier("whitened", 0.05, default_model).space_.shape == (n, n - 6)
+
+
 def test_a_gallery_of_older_identity_surfaces_is_refused_with_one_line(tmp_path):
     """Surfaces of another definition do not compare: the gallery says so instead of answering."""
     from pointface.fitting.identity_surface import SURFACE_VERSION
 
+    import json
     from dataclasses import replace
 
     g = Gallery(tmp_path / "g.sqlite")  # as an older pointface wrote it
@@ -247,8 +277,10 @@ def test_a_gallery_of_older_identity_surfaces_is_refused_with_one_line(tmp_path)
     with pytest.raises(GalleryError, match=message):  # from Python, without the CLI's checks
         g.identifier("whitened", 0.05)
     unversioned = Gallery(tmp_path / "u.sqlite")  # surfaces enrolled before versions: version 1
-    unversioned.enrol("alice", [("a.png", "h1", older)],
-                      {k: v for k, v in SETTINGS.items() if k != "surface_version"})
+    unversioned.enrol("alice", [("a.png", "h1", older)], {**SETTINGS, "surface_version": SURFACE_VERSION - 1})
+    stored = {k: v for k, v in unversioned.settings().items() if k != "surface_version"}
+    unversioned.db.execute("UPDATE meta SET value = ? WHERE key = 'settings'", (json.dumps(stored),))
+    unversioned.db.commit()
     with pytest.raises(GalleryError, match="identity surfaces of version 1,"):
         unversioned.check_settings({**SETTINGS, "surface_version": SURFACE_VERSION})
 

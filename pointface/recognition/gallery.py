@@ -32,7 +32,8 @@ from ..errors import GalleryError
 
 APPLICATION_ID = 0x50744663  # "PtFc"
 SCHEMA_VERSION = 3  # 3: scans hold the identity surface (older galleries gain the column)
-IDENTIFIER_FORMAT = 3  # bump when the stored identifier's layout changes: old caches retrain
+IDENTIFIER_FORMAT = 4  # bump when the stored identifier's layout changes: old caches retrain
+# (4: identity surfaces compared in their own space, `Identifier.space_`)
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS people (
@@ -359,6 +360,10 @@ class Gallery:
 
         if not person or not person.strip():
             raise GalleryError("a person needs a non-empty name")
+        if settings.get("identity", "surface") == "surface" and "surface_version" not in settings:
+            from ..fitting.identity_surface import SURFACE_VERSION
+
+            settings = {**settings, "surface_version": SURFACE_VERSION}  # what this pointface measures
         self._upgrade()
         now = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
         added, duplicates = 0, []
@@ -504,12 +509,17 @@ class Gallery:
         """The open-set Identifier for the current content, trained and calibrated when the cache
         does not hold one for exactly this content (and stored, unless read-only). Training a
         gallery of identity surfaces needs its model (for the population covariance of the
-        gate): `model`, else the gallery's own model file, loaded and checked by fingerprint."""
+        gate and the space surfaces are compared in): `model`, else the gallery's own model file,
+        loaded and checked by fingerprint. Surfaces of another version are refused."""
         import sklearn
 
         from .. import __version__
+        from ..fitting.identity_surface import SURFACE_VERSION
         from .openset import Identifier
 
+        surfaces = self.identity() == "surface"
+        if surfaces:
+            self._check_surface_version(SURFACE_VERSION)
         key = json.dumps([self.generation(), classifier, float(target_frr), IDENTIFIER_FORMAT,
                           __version__, sklearn.__version__])
         if not self._legacy:
@@ -519,7 +529,10 @@ class Gallery:
                 try:
                     with np.load(io.BytesIO(row[2]), allow_pickle=False) as npz:
                         arrays = {name: npz[name] for name in npz.files}
-                    return Identifier.from_state(json.loads(row[1]), arrays)
+                    cached = Identifier.from_state(json.loads(row[1]), arrays)
+                    # surfaces are compared in their space, coefficients in all of theirs
+                    if (cached.space_ is not None) == surfaces:
+                        return cached
                 except Exception:  # noqa: BLE001 - whatever is wrong with it, retraining is safe
                     pass  # a damaged cache is retrained, never a dead end
         X, y, w = self.samples()
