@@ -78,7 +78,7 @@ def fused(fits, lengths=(1, 3, 6), enrolled=5):
     fold protocol above, whitened)."""
     from pointface.dataset import coefficient_matrix
     from pointface.recognition import Identifier
-    from pointface.recognition.identity import identity_space, population_covariance
+    from pointface.recognition.identity import population
 
     fits = fits.reset_index(drop=True)
     ok = (fits.status == "ok").to_numpy()
@@ -91,9 +91,8 @@ def fused(fits, lengths=(1, 3, 6), enrolled=5):
         right = accepted = known = rejected = strangers = 0
         for stranger in sorted(fits.person.unique()):
             train = enrol & (fits.person != stranger).to_numpy()
-            identifier = Identifier("whitened", population_covariance=population_covariance(
-                "surface", X.shape[1], DEFAULT), space=identity_space("surface", X.shape[1], DEFAULT)
-            ).fit(X[train], fits.person[train], w[train])
+            identifier = Identifier("whitened", *population("surface", X.shape[1], DEFAULT)).fit(
+                X[train], fits.person[train], w[train])
             for person in sorted(fits.person.unique()):
                 probes = np.flatnonzero(ok & (~enrol | (person == stranger))
                                         & (fits.person == person).to_numpy())

@@ -69,12 +69,11 @@ def read_rows(table: Path) -> list[dict]:
 def _current(row: dict) -> bool:
     """Whether a resumed row is as this pointface would fit it: an ok row's identity surface of
     another version (before the version was recorded: 1) is fitted again."""
-    from .fitting.identity_surface import SURFACE_VERSION
+    from .fitting.identity_surface import SURFACE_VERSION, recorded_version
 
     if row.get("status") != "ok" or "s1" not in row:
         return True
-    version = row.get("surface_version")
-    return (1 if version is None or version != version else int(version)) == SURFACE_VERSION
+    return recorded_version(row.get("surface_version")) == SURFACE_VERSION
 
 
 def check_table_path(path: Path) -> None:

@@ -119,7 +119,7 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
     from .dataset import coefficient_matrix
     from .errors import InputError
     from .recognition import CLASSIFIERS
-    from .recognition.identity import TABLE_PREFIX, identity_space, population_covariance
+    from .recognition.identity import TABLE_PREFIX, population
     from .recognition.openset import Identifier
 
     names = classifiers or list(CLASSIFIERS)
@@ -133,11 +133,10 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
                          f"table written before pointface fitted it?): fit the scans again, or "
                          f"compare the coefficients")
     if identity == "surface" and ok.any():
-        from .fitting.identity_surface import SURFACE_VERSION
+        from .fitting.identity_surface import SURFACE_VERSION, recorded_version
 
-        # tables written before the version was recorded hold version 1
         recorded = fits.get("surface_version", pd.Series(np.nan, index=fits.index))[ok]
-        versions = set(recorded.fillna(1).astype(int).tolist())
+        versions = {recorded_version(v) for v in recorded}
         if versions != {SURFACE_VERSION}:
             found = " and ".join(str(v) for v in sorted(versions))
             raise InputError(f"the fit table's identity surfaces are of version {found}, this "
@@ -154,8 +153,7 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
             raise InputError(f"the fits were made with model {', '.join(sorted(others))}, not the "
                              "default: pass the fitted model (model=...)")
     try:
-        population = population_covariance(identity, X.shape[1], model)
-        space = identity_space(identity, X.shape[1], model)
+        covariance, space = population(identity, X.shape[1], model)
     except ValueError as exc:
         raise InputError(str(exc)) from None
     ok_rank = fits[ok].groupby("person").cumcount().reindex(fits.index)  # frames are in order
@@ -169,7 +167,7 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
         if not train.any() or not probes.any():
             continue
         for name in names:
-            ident = Identifier(name, target_frr, population, space).fit(X[train], fits.person[train],
+            ident = Identifier(name, target_frr, covariance, space).fit(X[train], fits.person[train],
                                                                  weights[train])
             matches = ident.identify(X[probes])
             for i, m in zip(np.flatnonzero(probes), matches):

@@ -53,6 +53,12 @@ MIN_FACING = 0.2        # a vertex whose normal turns further from its view ray 
 MAX_DETAIL_MM = 3.0
 
 
+def recorded_version(value) -> int:
+    """The surface version a gallery, table or JSON recorded; one that recorded none (None,
+    NaN: written before versions were) holds version 1."""
+    return 1 if value is None or value != value else int(value)
+
+
 @dataclass(frozen=True, eq=False)
 class SurfaceLayout:
     """Which vertices the identity surface uses and the cell of each, for one model."""

@@ -137,8 +137,14 @@ class FitResult:
                    d.get("scan", ""), d.get("status", "ok"), tuple(d.get("reasons", ())),
                    d.get("checks", {}), d.get("localisation", {}), d.get("camera", {}),
                    tuple(d.get("identity_surface_mm") or ()),
-                   # JSON written before versions were recorded holds version 1 surfaces
-                   int(d.get("identity_surface_version") or (1 if d.get("identity_surface_mm") else 0)))
+                   _surface_version(d))
+
+
+def _surface_version(d: dict) -> int:
+    """The surface version a fit's JSON records (0 without a surface; see recorded_version)."""
+    from .identity_surface import recorded_version
+
+    return recorded_version(d.get("identity_surface_version")) if d.get("identity_surface_mm") else 0
 
 
 def describe_failure(result: FitResult) -> str:

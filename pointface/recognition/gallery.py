@@ -556,23 +556,23 @@ class Gallery:
     def _check_surface_version(self, version: int):
         """GalleryError unless the gallery's identity surfaces are of `version` (a gallery of
         surfaces that recorded none holds version 1)."""
+        from ..fitting.identity_surface import recorded_version
+
         stored = self.settings()
         if self.identity() != "surface" or not stored:
             return
-        held = stored.get("surface_version") or 1
+        held = recorded_version(stored.get("surface_version"))
         if held != version:
             raise GalleryError(f"{self.path}: the gallery holds identity surfaces of version {held}, "
                                f"this pointface measures version {version}: enrol the people again "
                                f"into a new gallery (`pointface gallery show PERSON` lists their scans)")
 
     def _population(self, k: int, model):
-        """The gate's population covariance and the identities' space (identity.py)."""
-        from ..fitting.identity_surface import SURFACE_VERSION
-        from .identity import identity_space, population_covariance
+        """The gate's population covariance and the identities' space (identity.py); the
+        surfaces' version is checked by `identifier`, the one caller."""
+        from .identity import population
 
         identity = self.identity()
-        if identity == "surface":
-            self._check_surface_version(SURFACE_VERSION)
         if identity == "surface" and model is None:
             from ..errors import PointfaceError
             from ..models import load_model
@@ -587,7 +587,7 @@ class Gallery:
                 raise GalleryError(f"{self.path}: {settings['model_path']} is not the model the "
                                    "gallery was fitted with (its fingerprint differs)")
         try:
-            return population_covariance(identity, k, model), identity_space(identity, k, model)
+            return population(identity, k, model)
         except ValueError as exc:
             raise GalleryError(f"{self.path}: {exc}") from None
 

@@ -27,33 +27,18 @@ def identity_vector(result, identity: str) -> np.ndarray:
     return np.asarray(values, float)
 
 
-def population_covariance(identity: str, k: int, model=None) -> np.ndarray:
-    """The covariance of identities in the population, for the open-set gate: the identity
-    matrix for coefficients (they are in sigmas), the model's surface covariance for identity
-    surfaces (which needs the model)."""
+def population(identity: str, k: int, model=None) -> tuple[np.ndarray, np.ndarray | None]:
+    """What the open-set gate needs to know of identities of length k, as the Identifier's
+    `population_covariance` and `space`: for coefficients (in sigmas) the identity matrix and all
+    of their space (None); for identity surfaces (which need the model) the model's surface
+    covariance and the space they live in, without their 6 rigid directions."""
     if identity == "coefficients":
-        return np.eye(k)
+        return np.eye(k), None
     if model is None:
-        raise ValueError("the population covariance of identity surfaces needs the model")
-    from ..fitting.identity_surface import surface_population_covariance
-
-    cov = surface_population_covariance(model)
-    if cov.shape != (k, k):
-        raise ValueError(f"the model's identity surface has {len(cov)} cells, not {k}")
-    return cov
-
-
-def identity_space(identity: str, k: int, model=None) -> np.ndarray | None:
-    """The space identities of `identity` live in, as (k, r) orthonormal columns, for the
-    Identifier's `space`: identity surfaces have their rigid part taken out (6 directions no
-    surface has); None for coefficients (all of it)."""
-    if identity == "coefficients":
-        return None
-    if model is None:
-        raise ValueError("the space of identity surfaces needs the model")
-    from ..fitting.identity_surface import surface_layout
+        raise ValueError("the population of identity surfaces needs the model")
+    from ..fitting.identity_surface import surface_layout, surface_population_covariance
 
     space = surface_layout(model).space
     if len(space) != k:
         raise ValueError(f"the model's identity surface has {len(space)} cells, not {k}")
-    return space
+    return surface_population_covariance(model), space

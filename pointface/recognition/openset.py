@@ -71,10 +71,10 @@ class Identifier:
     target_frr : share of genuine probes the calibrated gate may reject
     population_covariance : (k, k) covariance of identities in the population (B above); None:
         the identity matrix, right for shape coefficients in sigmas
-        (`identity.population_covariance` gives it for a model and identity)
+        (`identity.population` gives it for a model and identity)
     space : (k, r) orthonormal columns spanning the space the identities live in, when it is
         smaller than k (identity surfaces have their rigid part taken out:
-        `identity.identity_space`); everything is compared in its coordinates. None: all of it.
+        `identity.population`); everything is compared in its coordinates. None: all of it.
         Without it the directions no identity has would add a constant to every evidence
         ("anyone" is widened there, a person is not): about +8 nats for identity surfaces.
     """
