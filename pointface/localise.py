@@ -11,7 +11,7 @@ nearest point, the most prominent point) survives all of that, so:
 3. in every segment, points that stand out from their surroundings (the nose's prominence,
    measured against the same segment only, so that a wall or a torso behind does not count) are
    nose-tip candidates; the `max_candidates` most prominent of the whole frame are verified;
-4. each candidate is tried with several start rotations (yaw -60..60 deg): the mean face's inner
+4. each candidate is tried with several start rotations (yaw 0 and +-30 deg): the mean face's inner
    crop is placed with its nose tip there and aligned by Open3D's point-to-plane ICP with a Tukey
    kernel (two stages; the second leaves out scan points well in front of the face: hands,
    beards); the alignment is scored against the depth map by visibility: the share of the face's
@@ -84,7 +84,10 @@ class LocaliseOptions:
     """
 
     max_candidates: int = 10
-    yaw_starts_deg: tuple = (0.0, -30.0, 30.0, -60.0, 60.0)
+    # Starts at +-60 deg decided no ok fit of 324 real crops or 100 hard simulated frames (the
+    # fits were the same to the bit without them; faces turned that far are the profile pass's)
+    # and cost 12 % of a real crop's fit_s (session 10).
+    yaw_starts_deg: tuple = (0.0, -30.0, 30.0)
     profile_yaws_deg: tuple = (-50.0, 50.0)
     profile_candidates: int = 4
     inlier_mm: float = 6.0
