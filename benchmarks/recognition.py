@@ -59,6 +59,20 @@ def real_people(refit: bool):
     return fits
 
 
+def by_pitch(scores):
+    """Genuine probes (whitened) by how far their head is pitched beyond the pitches of their
+    best match's enrolled frames (what `identify` notes from 10 deg on)."""
+    known = scores[(scores.classifier == "whitened") & scores.enrolled]
+    edges = [-1.0, 0.0, 5.0, 10.0, 15.0, 20.0, 90.0]
+    labels = ["within their range", "0-5 deg beyond", "5-10 deg", "10-15 deg", "15-20 deg", "> 20 deg"]
+    bins = pd.cut(known.pitch_beyond_enrolled_deg, edges, labels=labels)
+    table = known.groupby(bins, observed=False).agg(
+        probes=("accepted", "size"), falsely_rejected=("accepted", lambda a: f"{100 * (1 - a.mean()):.1f} %"),
+        rank1=("correct", lambda c: f"{100 * c.mean():.1f} %"))
+    near = known.pitch_beyond_enrolled_deg <= 10.0
+    return table.reset_index(names="pitch beyond the enrolled frames"), near.mean(), 1 - known[near].accepted.mean()
+
+
 def one_person_enrolled(fits):
     """Every ordered pair (enrolled, stranger) of people: a gallery of one."""
     rows = []
@@ -176,6 +190,7 @@ def main():
         ok = fits.status == "ok"
         single = one_person_enrolled(fits)
         coefficients, _ = open_set_protocol(fits, identity="coefficients")
+        pitch_table, near_share, near_frr = by_pitch(scores)
         lines += [f"### Real people: `kinect2-faces`, 6 people x 54 Kinect v2 frames ({int(ok.sum())} "
                   f"fitted, {int((~ok).sum())} refused and never enrolled or identified)", "",
                   "Identity surface (the default; `fitting/identity_surface.py`):", "",
@@ -187,6 +202,13 @@ def main():
                   f"{100 * single.strangers_rejected:.1f} % of the stranger's frames rejected, "
                   f"{100 * single.false_rejection:.1f} % of the person's own frames rejected.", "",
                   "DET curves: `benchmarks/recognition.png`.", "",
+                  "Known probes by how far the head is pitched beyond the pitches of the best "
+                  "match's enrolled frames (whitened; `identify` adds a note beyond 10 deg). The "
+                  "enrolled frames are each person's first five, in one pose; later frames tilt "
+                  "the head by up to 30 deg:", "",
+                  markdown_table(pitch_table), "",
+                  f"Within 10 deg of the enrolled pitches ({100 * near_share:.0f} % of the known "
+                  f"probes) {100 * near_frr:.1f} % are falsely rejected (the gate's target: 5 %).", "",
                   "Fused probes (`identify --fuse`): consecutive probe frames of one person; the "
                   "classifier judges their quality-weighted mean identity, the gate their mean "
                   "evidence against the single-frame limit (no credit taken for the frames being "

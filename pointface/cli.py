@@ -665,7 +665,9 @@ def identify(probes, db_path, model_path, intrinsics, method, components, near, 
     that person (near their enrolled fits, and unusual enough for anyone else) reaches the
     calibrated limit (open set: a stranger is answered "unknown"). One line per probe: the
     person (or unknown), the evidence and its limit, the distance to the person's enrolled
-    fits (in within-person standard deviations), the runner-up. A probe without a plausible face answers "no face", never a person;
+    fits (in within-person standard deviations), the runner-up; a note when the head is pitched
+    more than 10 deg beyond every enrolled frame of the person named (such probes are often
+    rejected: enrol frames at that pose). A probe without a plausible face answers "no face", never a person;
     one that cannot be read is reported. The gallery is only read (a trained identifier is
     cached in it when the file is writable; a read-only gallery works as well).
 
@@ -709,6 +711,8 @@ def identify(probes, db_path, model_path, intrinsics, method, components, near, 
             runner = f", runner-up {printable(m.runner_up)}" if m.runner_up else ""
             click.echo(f"{answer.scan}: {who} (evidence {m.evidence:+.1f}, limit {m.threshold:+.1f}; "
                        f"distance {m.distance:.2f}{runner})")
+            for note in answer.notes:
+                click.echo(f"  note: {note}")
     readable = [a.to_dict() for a in answers if a.status != "error"]
     if json_path:
         if to_stdout:

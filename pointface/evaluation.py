@@ -112,7 +112,8 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
     probes, the share of them falsely rejected by the calibrated gate, the share of strangers
     rejected, the share of known probes both accepted and right (open-set accuracy), DIR at a few
     FPIR, and the probes answered "no face"; and one row per probe, fold and classifier (the gate's
-    evidence is the score: higher is more like the claimed person; the whitened distance too).
+    evidence is the score: higher is more like the claimed person; the whitened distance too;
+    and how far the probe is pitched beyond its best match's enrolled frames, NaN without poses).
     """
     import pandas as pd
 
@@ -121,6 +122,7 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
     from .recognition import CLASSIFIERS
     from .recognition.identity import TABLE_PREFIX, population
     from .recognition.openset import Identifier
+    from .recognition.workflow import pitch_beyond_enrolled
 
     names = classifiers or list(CLASSIFIERS)
     fits = fits.reset_index(drop=True)
@@ -159,6 +161,9 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
     ok_rank = fits[ok].groupby("person").cumcount().reindex(fits.index)  # frames are in order
     enrol_mask = ok & (ok_rank.to_numpy() < enrolled)
     people = sorted(fits.person.unique())
+    # how far each probe is pitched beyond its best match's enrolled frames (workflow.py)
+    pitch = fits["rotation_x_deg"].to_numpy(float) if "rotation_x_deg" in fits else np.full(len(fits), np.nan)
+    enrolled_pitch = {p: pitch[enrol_mask & (fits.person == p).to_numpy()] for p in people}
     score_rows = []
     for stranger in people:
         is_stranger = (fits.person == stranger).to_numpy()
@@ -176,7 +181,9 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
                                    "truth": truth, "enrolled": truth != stranger,
                                    "best": m.best, "correct": m.best == truth, "distance": m.distance,
                                    "evidence": m.evidence, "threshold": m.threshold,
-                                   "accepted": m.person is not None})
+                                   "accepted": m.person is not None,
+                                   "pitch_beyond_enrolled_deg": pitch_beyond_enrolled(
+                                       enrolled_pitch[m.best], pitch[i])})
     scores = pd.DataFrame(score_rows)
     failed = fits[~ok]
     summary = []

@@ -453,3 +453,42 @@ def test_a_probe_far_from_everyone_outside_the_populations_span_is_rejected():
     assert evidence == sorted(evidence, reverse=True), evidence
     assert all(identifier.identify(centres[0] + d * outside)[0].person is None for d in (10, 30))
     assert identifier.identify(centres[0])[0].person == "p0"
+
+
+def test_pitch_beyond_enrolled_is_the_distance_outside_their_range():
+    from pointface.recognition.workflow import pitch_beyond_enrolled
+
+    assert pitch_beyond_enrolled([3.0, 7.5, 5.0], 5.0) == 0.0
+    assert pitch_beyond_enrolled([3.0, 7.5, 5.0], 20.0) == 12.5
+    assert pitch_beyond_enrolled([3.0, 7.5, 5.0], -1.0) == 4.0
+
+
+def test_identify_notes_a_real_probe_pitched_far_beyond_the_enrolled_frames(tmp_path):
+    """Real Kinect v2 frames: person01 enrolled at 3-7 deg of pitch; the same person's frame at
+    about 31 deg (where most genuine probes are rejected) carries a note, a frame at 8 deg none."""
+    import shutil
+
+    from conftest import SHARED
+
+    faces = SHARED / "data" / "kinect2-faces"
+    if not faces.exists():
+        pytest.skip("../shared/data/kinect2-faces is absent")
+    for person, frames in (("person01", (0, 1, 2, 3, 37)), ("person04", (0, 1, 2))):
+        for frame in frames:
+            for suffix in (".png", ".intrinsics.json"):
+                shutil.copy(faces / person / f"{frame:02d}{suffix}", tmp_path / f"{person}_{frame:02d}{suffix}")
+    runner = CliRunner()
+    db = str(tmp_path / "g.sqlite")
+    for person in ("person01", "person04"):
+        out = runner.invoke(cli, ["enrol", person, *(str(tmp_path / f"{person}_{f:02d}.png") for f in (0, 1, 2)),
+                                  "--db", db, "-q"])
+        assert out.exit_code == 0, out.output
+    near, far = str(tmp_path / "person01_03.png"), str(tmp_path / "person01_37.png")
+    out = runner.invoke(cli, ["identify", near, far, "--db", db, "-q", "--json", str(tmp_path / "a.json")])
+    assert out.exit_code == 0, out.output
+    answers = {a["scan"]: a for a in json.loads((tmp_path / "a.json").read_text())}
+    assert answers[near]["pitch_beyond_enrolled_deg"] < 5 and answers[near]["notes"] == []
+    assert answers[far]["pitch_beyond_enrolled_deg"] > 15
+    assert len(answers[far]["notes"]) == 1 and "enrol frames at this pose" in answers[far]["notes"][0]
+    lines = out.output.splitlines()
+    assert lines[lines.index(next(x for x in lines if x.startswith(far))) + 1].startswith("  note: the head is pitched")

@@ -7,13 +7,13 @@ components, band, intrinsics option), so that enrolled and probe fits compare.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import GalleryError
-from .gallery import Gallery, file_sha256
+from .gallery import Gallery, file_sha256, printable
 from .identity import identity_vector
 from .classifiers import DEFAULT_CLASSIFIER
 from .openset import DEFAULT_FRR, Match
@@ -80,6 +80,20 @@ class EnrolReport:
     refused: list = field(default_factory=list)      # (path, reason): no plausible face
 
 
+# Identity surfaces still move with the head's pitch (the fit's pose and the forehead's slope
+# trade against each other). Real people (kinect2-faces, 5 consecutive frames enrolled; BENCHMARKS.md
+# "Recognition"): genuine probes pitched at most 10 deg beyond the pitches of their best match's
+# enrolled frames were falsely rejected 7.4 % of the time (the gate's target is 5 %), 10-15 deg
+# beyond 26 %, 15-20 deg 73 %, further 95 %. So an answer says how far its probe lies beyond
+# the enrolled pitches of the person it names, and notes it from POSE_NOTE_DEG on.
+POSE_NOTE_DEG = 10.0
+
+
+def pitch_beyond_enrolled(enrolled_pitch_deg, pitch_deg: float) -> float:
+    """How far (deg, >= 0) a pitch lies outside the range of the enrolled frames' pitches."""
+    return float(max(min(enrolled_pitch_deg) - pitch_deg, pitch_deg - max(enrolled_pitch_deg), 0.0))
+
+
 @dataclass(frozen=True)
 class ProbeAnswer:
     scan: str                  # one file, or several joined by ", " when fused
@@ -87,6 +101,10 @@ class ProbeAnswer:
     status: str                # the fit's status ("ok", "no-face", "implausible") or "error"
     reasons: tuple = ()
     fits: tuple = ()           # the FitResults behind the answer
+    # deg beyond the pitches of the best match's enrolled frames (the fits' median), and what
+    # that means for the answer (see POSE_NOTE_DEG)
+    pitch_beyond_enrolled_deg: float | None = None
+    notes: tuple = ()
 
     @property
     def person(self) -> str | None:
@@ -97,8 +115,28 @@ class ProbeAnswer:
                "reasons": list(self.reasons)}
         if self.match:
             out.update(self.match.to_dict())
+            out["pitch_beyond_enrolled_deg"] = self.pitch_beyond_enrolled_deg
+            out["notes"] = list(self.notes)
         out["fits"] = [f.to_dict() for f in self.fits]
         return out
+
+
+def _with_pose_note(answer: ProbeAnswer, gallery: Gallery, enrolled: dict) -> ProbeAnswer:
+    """`answer` with how far its probe is pitched beyond the best match's enrolled frames
+    (`enrolled` caches person -> their pitches, read once per person)."""
+    person = answer.match.best
+    if person not in enrolled:
+        enrolled[person] = [s["pose"]["rotation_deg"][0] for s in gallery.scans(person)]
+    pitches = enrolled[person]
+    pitch = float(np.median([r.pose.rotation_deg[0] for r in answer.fits]))
+    beyond = pitch_beyond_enrolled(pitches, pitch)
+    notes = ()
+    if beyond > POSE_NOTE_DEG:
+        notes = (f"the head is pitched {pitch:+.0f} deg, {beyond:.0f} deg beyond every enrolled "
+                 f"frame of {printable(person)} ({min(pitches):+.0f} to {max(pitches):+.0f} deg): "
+                 "identities this far from every enrolled pose are often rejected; enrol frames "
+                 "at this pose",)
+    return replace(answer, pitch_beyond_enrolled_deg=beyond, notes=notes)
 
 
 def _model_and_settings(gallery, acquisition):
@@ -199,10 +237,12 @@ def identify_files(gallery: Gallery, paths, acquisition: Acquisition = Acquisiti
         X = np.array([identity_vector(r, identity) for _, r in good])
         w = np.array([quality_weight(r) for _, r in good])
         match = identifier.identify_fused(X, w, threshold)
-        return [ProbeAnswer(", ".join(p for p, _ in good), match, "ok", (),
-                            tuple(r for _, r in good))] + answers
+        return [_with_pose_note(ProbeAnswer(", ".join(p for p, _ in good), match, "ok", (),
+                                            tuple(r for _, r in good)), gallery, {})] + answers
     matches = identifier.identify(np.array([identity_vector(r, identity) for _, r in good]),
                                   threshold) if good else []
-    by_path = {p: ProbeAnswer(p, m, "ok", (), (r,)) for (p, r), m in zip(good, matches)}
+    enrolled = {}
+    by_path = {p: _with_pose_note(ProbeAnswer(p, m, "ok", (), (r,)), gallery, enrolled)
+               for (p, r), m in zip(good, matches)}
     failed = {a.scan: a for a in answers}
     return [by_path.get(str(p)) or failed[str(p)] for p, _, _ in results]
