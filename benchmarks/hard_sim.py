@@ -70,9 +70,9 @@ def _rms_to_mesh(points, vertices, model) -> float:
     return float(np.sqrt(np.mean(d ** 2)))
 
 
-def frame(truth_model, seed, yaw_limit=60.0, modes=None):
+def frame(truth_model, seed, yaw_limit=60.0, modes=None, nose_depth_mm=(500.0, 1500.0)):
     """A hard frame of a random face of truth_model (only its first `modes` components when
-    given)."""
+    given), its nose tip at a depth drawn from `nose_depth_mm`."""
     rng = np.random.default_rng(seed)
     camera = "kinect-v2" if seed % 2 else "kinect-v1"
     k = CAMERAS[camera]
@@ -80,7 +80,7 @@ def frame(truth_model, seed, yaw_limit=60.0, modes=None):
     if modes is not None:
         alpha[modes:] = 0.0
     shape = truth_model.instance(alpha)
-    pose = random_pose(truth_model, shape, k, rng, nose_depth_mm=(500.0, 1500.0),
+    pose = random_pose(truth_model, shape, k, rng, nose_depth_mm=nose_depth_mm,
                        yaw_deg=(-yaw_limit, yaw_limit), pitch_deg=(-20.0, 20.0), roll_deg=(-15.0, 15.0))
     scene = random_scene(rng, camera)
     scan, truth = synthesize(truth_model, rng=rng, coefficients=alpha, pose=pose, intrinsics=k,
@@ -88,10 +88,11 @@ def frame(truth_model, seed, yaw_limit=60.0, modes=None):
     return DepthMap(check_depth_map(scan), k, f"sim{seed}"), truth, camera, scene
 
 
-def run_faces(truth_name, truth_model, fit_name, fit_model, n, seed0, components=20, modes=None):
+def run_faces(truth_name, truth_model, fit_name, fit_model, n, seed0, components=20, modes=None,
+              **frame_options):
     rows = []
     for i in range(n):
-        depth, truth, camera, scene = frame(truth_model, seed0 + i, modes=modes)
+        depth, truth, camera, scene = frame(truth_model, seed0 + i, modes=modes, **frame_options)
         start = time.perf_counter()
         result = fit(depth, fit_model, FitOptions(components=components))
         seconds = time.perf_counter() - start
@@ -187,6 +188,14 @@ def main():
                           "best approximation by the fitted modes, median mm": (
                               round(float(ok.span_floor_rms_mm.median()), 2)
                               if "span_floor_rms_mm" in ok else "")})
+    # Beyond the main range: the issue asks for faces at 0.4-2 m (yaw to 30 deg here).
+    ranges = []
+    for low, high in ((400.0, 500.0), (1500.0, 1750.0), (1750.0, 2000.0)):
+        t = run_faces("ICT", ict, "ICT", ict, half, 9000, yaw_limit=30.0, nose_depth_mm=(low, high))
+        ok = t[t.status == "ok"]
+        ranges.append({"nose at": f"{low / 1000:.2f}-{high / 1000:.2f} m", "scans": len(t), "ok": len(ok),
+                       "median shape RMSE mm (ok)": round(float(ok.shape_rmse_mm.median()), 2) if len(ok) else "",
+                       "ok with RMSE > 3 mm": int((ok.shape_rmse_mm > 3).sum())})
     nonface = run_non_faces(load_model("default"), 2 if args.quick else 10)
     nonface.to_csv(out / "hard_sim_non_faces.csv", index=False)
     nf = nonface.groupby("kind").agg(frames=("status", "size"),
@@ -213,6 +222,8 @@ def main():
             + "\n\nThe last column is a floor: the true face's inner vertices approximated by least "
             "squares with the fitted modes alone (no noise, the pose known), as RMS distance to that "
             "surface; no fit with those modes can be expected below it."
+            + "\n\n### ICT faces nearer and farther than that (yaw to +-30 deg)\n\n"
+            + markdown_table(pd.DataFrame(ranges))
             + "\n\n### Frames without a face (the packaged default model)\n\n" + markdown_table(nf) + "\n")
     print(text)
     write_section("hard-sim", text)
