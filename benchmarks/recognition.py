@@ -103,9 +103,10 @@ def fused(fits, lengths=(1, 3, 6), enrolled=5):
     rows = []
     for length in lengths:
         right = accepted = known = rejected = strangers = 0
+        covariance, space = population("surface", X.shape[1], DEFAULT)
         for stranger in sorted(fits.person.unique()):
             train = enrol & (fits.person != stranger).to_numpy()
-            identifier = Identifier("whitened", *population("surface", X.shape[1], DEFAULT)).fit(
+            identifier = Identifier("whitened", population_covariance=covariance, space=space).fit(
                 X[train], fits.person[train], w[train])
             for person in sorted(fits.person.unique()):
                 probes = np.flatnonzero(ok & (~enrol | (person == stranger))
