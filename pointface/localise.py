@@ -89,7 +89,11 @@ class LocaliseOptions:
     # and cost 12 % of a real crop's fit_s (session 10).
     yaw_starts_deg: tuple = (0.0, -30.0, 30.0)
     profile_yaws_deg: tuple = (-50.0, 50.0)
-    profile_candidates: int = 4
+    # 8, not 4 (session 10): on 21 hard frames turned 45-60 deg the nose was the 5th-9th most
+    # prominent point along the turned axis on 6; 5 of them fitted instead of 3 (median 2.6 ->
+    # 1.4 mm, none above 3 mm), real crops the same to the bit, 10 % more fit_s over hard frames
+    # (the pass runs whenever the frontal one finds no face).
+    profile_candidates: int = 8
     inlier_mm: float = 6.0
     free_space_mm: float = 15.0
     min_inlier_share: float = 0.5
@@ -451,6 +455,11 @@ class _Verifier:
                     registration.TransformationEstimationPointToPlane(registration.TukeyLoss(k=distance / 2)),
                     registration.ICPConvergenceCriteria(1e-3, 1e-3, iterations))
             transform = np.asarray(result.transformation)
+        # An ICP that ran off (seen on a turned face's few camera-facing points: translations
+        # of 1e14 mm) left the scan it was aligned to: no hypothesis.
+        moved = np.linalg.norm(transform[:3, :3] @ self.tip + transform[:3, 3] - tip)
+        if not (np.all(np.isfinite(transform)) and moved <= TARGET_RADIUS_MM):
+            return None
         shares = self.visibility(transform[:3, :3], transform[:3, 3])
         # Occluders (a hand, a beard) hide part of a face but must not hide most of it: a face
         # placed behind a wall or a torso is "occluded" everywhere.
