@@ -457,8 +457,8 @@ class _Verifier:
             transform = np.asarray(result.transformation)
         # An ICP that ran off (seen on a turned face's few camera-facing points: translations
         # of 1e14 mm) left the scan it was aligned to: no hypothesis.
-        moved = np.linalg.norm(transform[:3, :3] @ self.tip + transform[:3, 3] - tip)
-        if not (np.all(np.isfinite(transform)) and moved <= TARGET_RADIUS_MM):
+        if not (np.all(np.isfinite(transform))
+                and np.linalg.norm(transform[:3, :3] @ self.tip + transform[:3, 3] - tip) <= TARGET_RADIUS_MM):
             return None
         shares = self.visibility(transform[:3, :3], transform[:3, 3])
         # Occluders (a hand, a beard) hide part of a face but must not hide most of it: a face

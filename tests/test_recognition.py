@@ -461,6 +461,35 @@ def test_pitch_beyond_enrolled_is_the_distance_outside_their_range():
     assert pitch_beyond_enrolled([3.0, 7.5, 5.0], 5.0) == 0.0
     assert pitch_beyond_enrolled([3.0, 7.5, 5.0], 20.0) == 12.5
     assert pitch_beyond_enrolled([3.0, 7.5, 5.0], -1.0) == 4.0
+    assert pitch_beyond_enrolled([3.0, float("nan"), 7.5], 20.0) == 12.5  # unknown pitches ignored
+    assert np.isnan(pitch_beyond_enrolled([float("nan")], 20.0))
+    assert np.isnan(pitch_beyond_enrolled([3.0], float("nan")))
+
+
+def test_pose_note_names_the_best_match_of_a_rejected_probe_and_survives_poses_without_rotation(tmp_path):
+    from pointface.recognition.openset import Match
+    from pointface.recognition.workflow import ProbeAnswer, _with_pose_note
+
+    def posed(coefficients, pitch):
+        return FitResult(tuple(map(float, coefficients)), (), Pose((pitch, 0.0, 0.0), (0.0, 0.0, 700.0), 1.0),
+                         {"relative_error_percent": 1.0}, {}, "gauss-newton", "m", "default", "abc",
+                         {"fit_s": 0.1}, status="ok", checks={"inlier_share": 0.9, "robust_residual_mm": 1.0})
+
+    g = Gallery(tmp_path / "g.sqlite")
+    g.enrol("alice", [(f"a{i}.png", f"h{i}", posed([1, 2, 3], pitch)) for i, pitch in enumerate((2.0, 6.0))], SETTINGS)
+    match = Match(person=None, best="alice", score=0.0, distance=3.0, evidence=-5.0, threshold=0.0,
+                  runner_up=None, runner_up_score=None)
+    far = _with_pose_note(ProbeAnswer("p.png", match, "ok", (), (posed([1, 2, 3], 25.0),)), g, {})
+    assert far.pitch_beyond_enrolled_deg == pytest.approx(19.0)
+    assert len(far.notes) == 1 and "the best match, alice (+2 to +6 deg)" in far.notes[0]
+    fused = _with_pose_note(ProbeAnswer("p.png, q.png", match, "ok", (),
+                                        (posed([1, 2, 3], 5.0), posed([1, 2, 3], 7.0))), g, {})
+    assert fused.pitch_beyond_enrolled_deg == pytest.approx(0.0) and fused.notes == ()
+    assert far.to_dict()["notes"] == list(far.notes)
+    with sqlite3.connect(g.path) as db:  # a hand-edited gallery: poses without a rotation
+        db.execute("UPDATE scans SET pose = '{\"translation_mm\": [0, 0, 700]}'")
+    unknown = _with_pose_note(ProbeAnswer("p.png", match, "ok", (), (posed([1, 2, 3], 25.0),)), g, {})
+    assert unknown.pitch_beyond_enrolled_deg is None and unknown.notes == ()
 
 
 def test_identify_notes_a_real_probe_pitched_far_beyond_the_enrolled_frames(tmp_path):

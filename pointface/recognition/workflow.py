@@ -90,8 +90,13 @@ POSE_NOTE_DEG = 10.0
 
 
 def pitch_beyond_enrolled(enrolled_pitch_deg, pitch_deg: float) -> float:
-    """How far (deg, >= 0) a pitch lies outside the range of the enrolled frames' pitches."""
-    return float(max(min(enrolled_pitch_deg) - pitch_deg, pitch_deg - max(enrolled_pitch_deg), 0.0))
+    """How far (deg, >= 0) a pitch lies outside the range of the enrolled frames' pitches;
+    NaN when the pitch or every enrolled pitch is unknown (not finite)."""
+    enrolled = np.asarray(enrolled_pitch_deg, float)
+    enrolled = enrolled[np.isfinite(enrolled)]
+    if not len(enrolled) or not np.isfinite(pitch_deg):
+        return float("nan")
+    return float(max(enrolled.min() - pitch_deg, pitch_deg - enrolled.max(), 0.0))
 
 
 @dataclass(frozen=True)
@@ -125,17 +130,22 @@ def _with_pose_note(answer: ProbeAnswer, gallery: Gallery, enrolled: dict) -> Pr
     """`answer` with how far its probe is pitched beyond the best match's enrolled frames
     (`enrolled` caches person -> their pitches, read once per person)."""
     person = answer.match.best
-    if person not in enrolled:
-        enrolled[person] = [s["pose"]["rotation_deg"][0] for s in gallery.scans(person)]
+    if person not in enrolled:  # a pose without a rotation (a hand-edited gallery) is unknown
+        enrolled[person] = [(s["pose"].get("rotation_deg") or [np.nan])[0] for s in gallery.scans(person)]
     pitches = enrolled[person]
     pitch = float(np.median([r.pose.rotation_deg[0] for r in answer.fits]))
     beyond = pitch_beyond_enrolled(pitches, pitch)
+    if not np.isfinite(beyond):
+        return replace(answer, pitch_beyond_enrolled_deg=None)
     notes = ()
     if beyond > POSE_NOTE_DEG:
+        known = [p for p in pitches if np.isfinite(p)]
+        who = (printable(person) if answer.match.person
+               else f"the best match, {printable(person)}")
         notes = (f"the head is pitched {pitch:+.0f} deg, {beyond:.0f} deg beyond every enrolled "
-                 f"frame of {printable(person)} ({min(pitches):+.0f} to {max(pitches):+.0f} deg): "
-                 "identities this far from every enrolled pose are often rejected; enrol frames "
-                 "at this pose",)
+                 f"frame of {who} ({min(known):+.0f} to {max(known):+.0f} deg): identities this far "
+                 f"from every enrolled pose are often rejected; if this is {printable(person)}, "
+                 "enrol frames at this pose",)
     return replace(answer, pitch_beyond_enrolled_deg=beyond, notes=notes)
 
 
