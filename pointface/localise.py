@@ -91,8 +91,8 @@ class LocaliseOptions:
     profile_yaws_deg: tuple = (-50.0, 50.0)
     # 8, not 4 (session 10): on 21 hard frames turned 45-60 deg the nose was the 5th-9th most
     # prominent point along the turned axis on 6; 5 of them fitted instead of 3 (median 2.6 ->
-    # 1.4 mm, none above 3 mm), real crops the same to the bit, 10 % more fit_s over hard frames
-    # (the pass runs whenever the frontal one finds no face).
+    # 1.4 mm, none above 3 mm), real crops the same to the bit, 4-7 % more mean fit_s over hard
+    # frames (the pass runs whenever the frontal one finds no face).
     profile_candidates: int = 8
     inlier_mm: float = 6.0
     free_space_mm: float = 15.0
