@@ -101,9 +101,9 @@ def fused(fits, lengths=(1, 3, 6), enrolled=5):
     enrol = ok & (rank < enrolled)
     index = fits.groupby("person").cumcount().to_numpy()
     rows = []
+    covariance, space = population("surface", X.shape[1], DEFAULT)
     for length in lengths:
         right = accepted = known = rejected = strangers = 0
-        covariance, space = population("surface", X.shape[1], DEFAULT)
         for stranger in sorted(fits.person.unique()):
             train = enrol & (fits.person != stranger).to_numpy()
             identifier = Identifier("whitened", population_covariance=covariance, space=space).fit(

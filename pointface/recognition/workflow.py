@@ -85,7 +85,7 @@ class EnrolReport:
 # "Recognition"): genuine probes pitched at most 10 deg beyond the pitches of their best match's
 # enrolled frames were falsely rejected 7.4 % of the time (the gate's target is 5 %), 10-15 deg
 # beyond 26 %, 15-20 deg 73 %, further 95 %. So an answer says how far its probe lies beyond
-# the enrolled pitches of the person it names, and notes it from POSE_NOTE_DEG on.
+# the enrolled pitches of its best match, and notes it from POSE_NOTE_DEG on.
 POSE_NOTE_DEG = 10.0
 
 
