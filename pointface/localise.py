@@ -27,14 +27,16 @@ the model's own crop rule in the model's frame (so a turned face keeps its far c
 """
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from itertools import groupby
 
 import numpy as np
 
 from .camera import backproject
 from .depth import MIN_VALID_PIXELS, DepthMap
 from .pose import MODEL_TO_CAMERA, Pose, rotation_matrix
-from .threads import one_open3d_thread
+from .threads import one_open3d_thread, verification_threads
 
 MAX_FACE_DEPTH_MM = 3000.0   # a face further away has too few pixels to fit (and 7999 = saturated)
 MIN_FACE_DEPTH_MM = 250.0
@@ -449,11 +451,11 @@ class _Verifier:
             source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source))
             cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[keep]))
             cloud.normals = o3d.utility.Vector3dVector(normals[keep])
-            with one_open3d_thread():  # repeatable to the bit: see threads.py
-                result = registration.registration_icp(
-                    source, cloud, distance, transform,
-                    registration.TransformationEstimationPointToPlane(registration.TukeyLoss(k=distance / 2)),
-                    registration.ICPConvergenceCriteria(1e-3, 1e-3, iterations))
+            # The caller holds one_open3d_thread (see `localise`): repeatable to the bit.
+            result = registration.registration_icp(
+                source, cloud, distance, transform,
+                registration.TransformationEstimationPointToPlane(registration.TukeyLoss(k=distance / 2)),
+                registration.ICPConvergenceCriteria(1e-3, 1e-3, iterations))
             transform = np.asarray(result.transformation)
         # An ICP that ran off (seen on a turned face's few camera-facing points: translations
         # of 1e14 mm) left the scan it was aligned to: no hypothesis.
@@ -517,31 +519,43 @@ def localise(depth: DepthMap, model, options: LocaliseOptions = LocaliseOptions(
     """
     cleaned = clean(depth)
     labels, n_segments = segments(cleaned)
-    # (prominence, u, v, start yaw): the most prominent points in depth with every start
-    # rotation or, for faces turned further, those most prominent along a turned axis with that
-    # rotation alone.
-    if profiles:
-        starts = [(*c, yaw) for yaw in options.profile_yaws_deg
-                  for c in nose_candidates(cleaned, labels, options.profile_candidates,
-                                           rotation_matrix(0.0, yaw, 0.0)[:, 2])]
-    else:
-        starts = [(*c, yaw) for c in nose_candidates(cleaned, labels, options.max_candidates)
-                  for yaw in options.yaw_starts_deg]
-    if not starts:
-        return Localisation((), (), ("no surface of a head's size stands out like a nose",),
-                            0, n_segments)
-    verifier = _Verifier(cleaned, model, options, facing_only=profiles)
-    coarse = []
-    for prominence, u, v, yaw in starts:
-        h = verifier.hypothesis(u, v, yaw, prominence, stages=ICP_STAGES[:1])
-        if h is not None:
-            coarse.append((h, prominence, u, v))
-    coarse.sort(key=lambda c: c[0].score, reverse=True)
-    # Only the best coarse alignments are refined (the rest keep their coarse pose and score,
-    # ranked after them): the fine stage on every one cost a third of the localisation.
-    refined = sorted((verifier.hypothesis(u, v, h.start_yaw_deg, prominence, stages=ICP_STAGES[1:],
-                                          start=h.pose) or h
-                      for h, prominence, u, v in coarse[:REFINED]), key=lambda h: h.score, reverse=True)
+    # Candidates and their alignments are verified on a few Python threads at once (Open3D's
+    # registration and SciPy's filters release the GIL; each ICP still runs on one Open3D
+    # thread, so the result is the same to the bit whatever the number of threads).
+    with one_open3d_thread(), ThreadPoolExecutor(verification_threads()) as pool:
+        # (prominence, u, v, start yaw): the most prominent points in depth with every start
+        # rotation or, for faces turned further, those most prominent along a turned axis with
+        # that rotation alone.
+        if profiles:
+            found = pool.map(lambda yaw: nose_candidates(cleaned, labels, options.profile_candidates,
+                                                         rotation_matrix(0.0, yaw, 0.0)[:, 2]),
+                             options.profile_yaws_deg)
+            starts = [(*c, yaw) for yaw, candidates in zip(options.profile_yaws_deg, found)
+                      for c in candidates]
+        else:
+            starts = [(*c, yaw) for c in nose_candidates(cleaned, labels, options.max_candidates)
+                      for yaw in options.yaw_starts_deg]
+        if not starts:
+            return Localisation((), (), ("no surface of a head's size stands out like a nose",),
+                                0, n_segments)
+        verifier = _Verifier(cleaned, model, options, facing_only=profiles)
+
+        def coarse_of(candidate_starts):  # one candidate's starts: its scan target is built once
+            return [(h, prominence, u, v) for prominence, u, v, yaw in candidate_starts
+                    if (h := verifier.hypothesis(u, v, yaw, prominence,
+                                                  stages=ICP_STAGES[:1])) is not None]
+
+        def refined_of(c):
+            h, prominence, u, v = c
+            return verifier.hypothesis(u, v, h.start_yaw_deg, prominence, stages=ICP_STAGES[1:],
+                                       start=h.pose) or h
+
+        by_candidate = [list(group) for _, group in groupby(starts, key=lambda s: s[1:3])]
+        coarse = [c for group in pool.map(coarse_of, by_candidate) for c in group]
+        coarse.sort(key=lambda c: c[0].score, reverse=True)
+        # Only the best coarse alignments are refined (the rest keep their coarse pose and
+        # score, ranked after them): the fine stage on every one cost a third of the localisation.
+        refined = sorted(pool.map(refined_of, coarse[:REFINED]), key=lambda h: h.score, reverse=True)
     hypotheses = refined + [c[0] for c in coarse[REFINED:]]
     faces, tips = [], []
     for h in hypotheses:

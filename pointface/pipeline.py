@@ -113,12 +113,13 @@ def fit_many(paths, model_path, options: FitOptions, *, intrinsics_spec, preproc
 
 
 def local_pool(workers: int):
-    """A ProcessPoolExecutor of `workers` fresh processes with one OpenMP/BLAS thread each."""
+    """A ProcessPoolExecutor of `workers` fresh processes with one OpenMP/BLAS thread each (and
+    one hypothesis-verification thread: `threads.verification_threads`)."""
     from concurrent.futures import ProcessPoolExecutor
 
     import multiprocessing
 
-    from .threads import single_threaded_defaults
+    from .threads import worker_defaults
 
     # Not fork: a child forked from a process whose OpenMP/Open3D threads are running can
     # deadlock (seen with open3d 0.18); forkserver children start from a clean process.
@@ -127,7 +128,7 @@ def local_pool(workers: int):
     # fought over them (1.15-1.39x instead of up to 2x). Set in each worker before its first job
     # imports numpy or Open3D (a forkserver's children inherit the server's environment, not ours).
     return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context(method),
-                               initializer=single_threaded_defaults)
+                               initializer=worker_defaults)
 
 
 @contextmanager
@@ -147,11 +148,15 @@ def dask_client(scheduler: str):
             raise InputError(f"--scheduler {scheduler}: expected local:N with N >= 1")
         import dask
 
+        from .threads import THREADS_VARIABLE
+
         # Dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536 (to return memory to
         # the system), which pins glibc's mmap threshold: every array over 128 kB is then mapped
         # and unmapped afresh, and a fit took 18 % longer (27 real frames: 7.5 -> 8.8 s). None
         # unsets a variable there (distributed.nanny._get_env_variables).
-        with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}), \
+        # Each worker verifies hypotheses on one thread, as a local pool's do (threads.py).
+        with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+                              f"distributed.nanny.pre-spawn-environ.{THREADS_VARIABLE}": "1"}), \
                 LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                              dashboard_address=None) as cluster, Client(cluster) as client:
             yield client

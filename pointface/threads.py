@@ -17,6 +17,14 @@ makes every fit repeatable bit for bit, in one process, in workers and on Dask (
 `set_max_threads`; older versions need OMP_NUM_THREADS=1, which the CLI sets). It makes one
 process about 14 % slower (40 full frames: 24.5 -> 28.0 s; the second core helped only the
 ICPs) and workers no slower (they had no idle core to gain from).
+
+The second core is used across a fit's hypotheses instead (`verification_threads`, session 11):
+the localiser aligns its 30-40 candidate placements on two Python threads at once (Open3D's
+registration and SciPy's filters release the GIL), each ICP still on one Open3D thread and the
+hypotheses collected in their order, so the fit is the same to the bit on one thread or two.
+Measured on 30 hard 640x480 frames in one process: the localisation 0.274 -> 0.187 s per frame,
+the median fit_s 0.50-0.54 -> 0.41-0.42 s. Workers (`--workers`, local Dask) verify on one
+thread: two workers of two threads each were no faster (60 frames: 2.48 and 2.50 frames/s).
 """
 from __future__ import annotations
 
@@ -67,3 +75,23 @@ def one_open3d_thread():
         finally:
             # get_max_threads reports the cores when no limit was set: lift it again then.
             limit(0 if before >= _cores() else before)
+
+
+THREADS_VARIABLE = "POINTFACE_THREADS"
+
+
+def verification_threads() -> int:
+    """Python threads on which one fit verifies its face hypotheses at once: every core, or
+    POINTFACE_THREADS (1 in the workers of `--workers` and local Dask clusters, which already
+    keep every core busy with frames of their own). Each ICP still runs on one Open3D thread,
+    so a fit's result does not depend on how many there are."""
+    try:
+        return max(1, int(os.environ.get(THREADS_VARIABLE, _cores())))
+    except ValueError:
+        return 1
+
+
+def worker_defaults() -> None:
+    """A worker process's settings (a pool's initializer): one thread of everything."""
+    single_threaded_defaults()
+    os.environ.setdefault(THREADS_VARIABLE, "1")

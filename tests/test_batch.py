@@ -158,18 +158,21 @@ def test_resume_after_a_torn_line_keeps_every_finished_row(people, tmp_path):
 
 def test_local_workers_get_one_thread_unless_the_user_chose(monkeypatch):
     """The worker pool fit_many uses sets OMP_NUM_THREADS=1 in every worker (two workers with two
-    OpenMP threads each fought over two cores); a value the user set wins."""
+    OpenMP threads each fought over two cores), and one hypothesis-verification thread (the
+    frames keep the cores busy); a value the user set wins."""
     from pointface.pipeline import local_pool
 
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.delenv("POINTFACE_THREADS", raising=False)
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", "3")
     import os
 
     # os.getenv itself, not a helper from this module: importing the tests (and through them
     # pointface.cli) in the worker would set the variable there by itself.
     with local_pool(2) as pool:
-        seen = [pool.submit(os.getenv, name).result() for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")]
-    assert seen == ["1", "3"]
+        seen = [pool.submit(os.getenv, name).result()
+                for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "POINTFACE_THREADS")]
+    assert seen == ["1", "3", "1"]
 
 
 def _worker_environment(*names):
@@ -186,7 +189,7 @@ def test_local_dask_workers_fit_single_threaded_without_malloc_trimming():
 
     with dask_client("local:1") as client:
         assert client.submit(_worker_environment, "OMP_NUM_THREADS", "MALLOC_TRIM_THRESHOLD_",
-                             pure=False).result() == ("1", None)
+                             "POINTFACE_THREADS", pure=False).result() == ("1", None, "1")
 
 
 def test_a_fit_with_too_few_inliers_for_a_residual_still_gets_its_row():

@@ -200,3 +200,30 @@ def test_face_turned_50_to_60_degrees_is_fitted_by_the_profile_pass(packaged_mod
     frontal_only = fit(depth, packaged_model, FitOptions(components=20),
                        localise_options=LocaliseOptions(profile_yaws_deg=()))
     assert not frontal_only.ok
+
+
+@pytest.mark.parametrize("profiles", [False, True])
+def test_localisation_is_the_same_to_the_bit_on_one_or_two_threads(packaged_model, monkeypatch, profiles):
+    """Hypotheses are verified on several Python threads at once (threads.verification_threads);
+    each ICP still runs on one Open3D thread and the hypotheses keep their order, so the number
+    of threads, or Open3D's own threads being allowed, changes nothing."""
+    import open3d as o3d
+
+    from pointface.synth import random_scene, synthesize
+
+    rng = np.random.default_rng(11)
+    scan, _ = synthesize(packaged_model, rng=rng, scene=random_scene(rng, "kinect-v1"))
+    depth = DepthMap(check_depth_map(scan), KINECT_V1)
+    found = {}
+    limit = getattr(o3d.utility, "set_max_threads", lambda n: None)
+    before = o3d.utility.get_max_threads() if hasattr(o3d.utility, "get_max_threads") else 0
+    limit(0)  # a library user's process: Open3D may use every core
+    try:
+        for threads in ("1", "2", "2"):
+            monkeypatch.setenv("POINTFACE_THREADS", threads)
+            found.setdefault(threads, []).append(
+                [(h.score, h.pose.rotation.tobytes(), h.pose.translation_mm)
+                 for h in localise(depth, packaged_model, profiles=profiles).hypotheses])
+    finally:
+        limit(before)
+    assert len(found["1"][0]) > 5 and found["1"][0] == found["2"][0] == found["2"][1]
