@@ -99,7 +99,9 @@ def main():
             "`benchmarks/batch_speed.py`: each run fits the same frames into a table (`pointface fit "
             "... --table`), wall clock from the call to the written table, Dask's cluster start "
             "included; one OpenMP and BLAS thread per process and ICPs on one thread, as the CLI runs "
-            "(pointface/threads.py).\n\n")
+            "(pointface/threads.py); one process verifies its hypotheses on every core, each worker "
+            "on one, so the speed-up of workers over one process is less than their throughput "
+            "over one worker.\n\n")
     if args.full_frames:
         with tempfile.TemporaryDirectory() as tmp:
             frames = full_frames(Path(tmp), args.full_frames)
@@ -122,7 +124,9 @@ def main():
              "and was slower than with one, and two workers fought over the two cores (session 4: "
              "1.15-1.39x). Open3D's ICPs run on one thread as well: its TBB threads made one "
              "process 12 % faster (it is 14 % slower without them) but every run's rows different "
-             "by rounding (pointface/threads.py). Dask's nannies start workers with "
+             "by rounding (pointface/threads.py); since session 11 the localiser uses the cores "
+             "across a frame's quick alignments instead, in one process (each ICP on one thread). "
+             "Dask's nannies start workers with "
              "MALLOC_TRIM_THRESHOLD_=65536, which made "
              "every fit 18 % slower (glibc then maps and unmaps each array over 128 kB); "
              "`--scheduler local:N` starts them without it, and a cluster's workers should be "

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from itertools import groupby
 
 import numpy as np
 
@@ -451,11 +450,11 @@ class _Verifier:
             source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source))
             cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[keep]))
             cloud.normals = o3d.utility.Vector3dVector(normals[keep])
-            # The caller holds one_open3d_thread (see `localise`): repeatable to the bit.
-            result = registration.registration_icp(
-                source, cloud, distance, transform,
-                registration.TransformationEstimationPointToPlane(registration.TukeyLoss(k=distance / 2)),
-                registration.ICPConvergenceCriteria(1e-3, 1e-3, iterations))
+            with one_open3d_thread():  # repeatable to the bit: see threads.py
+                result = registration.registration_icp(
+                    source, cloud, distance, transform,
+                    registration.TransformationEstimationPointToPlane(registration.TukeyLoss(k=distance / 2)),
+                    registration.ICPConvergenceCriteria(1e-3, 1e-3, iterations))
             transform = np.asarray(result.transformation)
         # An ICP that ran off (seen on a turned face's few camera-facing points: translations
         # of 1e14 mm) left the scan it was aligned to: no hypothesis.
@@ -519,18 +518,21 @@ def localise(depth: DepthMap, model, options: LocaliseOptions = LocaliseOptions(
     """
     cleaned = clean(depth)
     labels, n_segments = segments(cleaned)
-    # Candidates and their alignments are verified on a few Python threads at once (Open3D's
-    # registration and SciPy's filters release the GIL; each ICP still runs on one Open3D
-    # thread, so the result is the same to the bit whatever the number of threads).
+    # Candidates and their alignments are verified on as many Python threads as there are cores
+    # (Open3D's registration and SciPy's filters release the GIL). Each ICP still runs on one
+    # Open3D thread (held here once for all of them) and `map` keeps the order, so the result is
+    # the same to the bit whatever the number of threads.
     with one_open3d_thread(), ThreadPoolExecutor(verification_threads()) as pool:
         # (prominence, u, v, start yaw): the most prominent points in depth with every start
         # rotation or, for faces turned further, those most prominent along a turned axis with
         # that rotation alone.
         if profiles:
-            found = pool.map(lambda yaw: nose_candidates(cleaned, labels, options.profile_candidates,
-                                                         rotation_matrix(0.0, yaw, 0.0)[:, 2]),
-                             options.profile_yaws_deg)
-            starts = [(*c, yaw) for yaw, candidates in zip(options.profile_yaws_deg, found)
+            def along(yaw):
+                return nose_candidates(cleaned, labels, options.profile_candidates,
+                                       rotation_matrix(0.0, yaw, 0.0)[:, 2])
+
+            starts = [(*c, yaw) for yaw, candidates in zip(options.profile_yaws_deg,
+                                                           pool.map(along, options.profile_yaws_deg))
                       for c in candidates]
         else:
             starts = [(*c, yaw) for c in nose_candidates(cleaned, labels, options.max_candidates)
@@ -539,19 +541,19 @@ def localise(depth: DepthMap, model, options: LocaliseOptions = LocaliseOptions(
             return Localisation((), (), ("no surface of a head's size stands out like a nose",),
                                 0, n_segments)
         verifier = _Verifier(cleaned, model, options, facing_only=profiles)
+        # Each candidate's scan target once (a candidate has several starts), then every start.
+        list(pool.map(lambda uv: verifier._target(*uv), dict.fromkeys(s[1:3] for s in starts)))
 
-        def coarse_of(candidate_starts):  # one candidate's starts: its scan target is built once
-            return [(h, prominence, u, v) for prominence, u, v, yaw in candidate_starts
-                    if (h := verifier.hypothesis(u, v, yaw, prominence,
-                                                  stages=ICP_STAGES[:1])) is not None]
+        def coarse_of(start):
+            prominence, u, v, yaw = start
+            return verifier.hypothesis(u, v, yaw, prominence, stages=ICP_STAGES[:1]), prominence, u, v
 
         def refined_of(c):
             h, prominence, u, v = c
             return verifier.hypothesis(u, v, h.start_yaw_deg, prominence, stages=ICP_STAGES[1:],
                                        start=h.pose) or h
 
-        by_candidate = [list(group) for _, group in groupby(starts, key=lambda s: s[1:3])]
-        coarse = [c for group in pool.map(coarse_of, by_candidate) for c in group]
+        coarse = [c for c in pool.map(coarse_of, starts) if c[0] is not None]
         coarse.sort(key=lambda c: c[0].score, reverse=True)
         # Only the best coarse alignments are refined (the rest keep their coarse pose and
         # score, ranked after them): the fine stage on every one cost a third of the localisation.

@@ -1,6 +1,7 @@
 """From a scan file to a FitResult: load, pre-process, fit. The one place that joins the layers."""
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import replace
 from contextlib import contextmanager
@@ -148,15 +149,16 @@ def dask_client(scheduler: str):
             raise InputError(f"--scheduler {scheduler}: expected local:N with N >= 1")
         import dask
 
-        from .threads import THREADS_VARIABLE
+        from .threads import VERIFICATION_THREADS_VARIABLE as THREADS
 
         # Dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536 (to return memory to
         # the system), which pins glibc's mmap threshold: every array over 128 kB is then mapped
         # and unmapped afresh, and a fit took 18 % longer (27 real frames: 7.5 -> 8.8 s). None
         # unsets a variable there (distributed.nanny._get_env_variables).
-        # Each worker verifies hypotheses on one thread, as a local pool's do (threads.py).
+        # Each worker verifies hypotheses on one thread, as a local pool's do, unless the user
+        # chose otherwise (threads.py).
         with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
-                              f"distributed.nanny.pre-spawn-environ.{THREADS_VARIABLE}": "1"}), \
+                              f"distributed.nanny.pre-spawn-environ.{THREADS}": os.environ.get(THREADS, "1")}), \
                 LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                              dashboard_address=None) as cluster, Client(cluster) as client:
             yield client

@@ -210,6 +210,7 @@ def test_localisation_is_the_same_to_the_bit_on_one_or_two_threads(packaged_mode
     import open3d as o3d
 
     from pointface.synth import random_scene, synthesize
+    from pointface.threads import _cores
 
     rng = np.random.default_rng(11)
     scan, _ = synthesize(packaged_model, rng=rng, scene=random_scene(rng, "kinect-v1"))
@@ -221,9 +222,62 @@ def test_localisation_is_the_same_to_the_bit_on_one_or_two_threads(packaged_mode
     try:
         for threads in ("1", "2", "2"):
             monkeypatch.setenv("POINTFACE_THREADS", threads)
-            found.setdefault(threads, []).append(
-                [(h.score, h.pose.rotation.tobytes(), h.pose.translation_mm)
-                 for h in localise(depth, packaged_model, profiles=profiles).hypotheses])
+            loc = localise(depth, packaged_model, profiles=profiles)
+            found.setdefault(threads, []).append((loc.hypotheses, [h for h, _ in loc.faces]))
     finally:
-        limit(before)
-    assert len(found["1"][0]) > 5 and found["1"][0] == found["2"][0] == found["2"][1]
+        limit(0 if before >= _cores() else before)
+    assert len(found["1"][0][0]) > 5 and found["1"][0] == found["2"][0] == found["2"][1]
+
+
+def test_icps_on_several_threads_share_one_open3d_thread_limit():
+    """Python threads inside `one_open3d_thread` at once all run Open3D on one thread; the
+    limit before comes back only when the last of them leaves."""
+    import threading
+
+    import open3d as o3d
+
+    from pointface.threads import _cores, one_open3d_thread
+
+    if not hasattr(o3d.utility, "set_max_threads"):
+        pytest.skip("Open3D < 0.19 has no thread limit of its own")
+    before = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(0)
+    inside, leave, seen = threading.Event(), threading.Event(), []
+
+    def other():
+        with one_open3d_thread():
+            inside.set()
+            leave.wait(10)
+
+    try:
+        worker = threading.Thread(target=other)
+        worker.start()
+        inside.wait(10)
+        with one_open3d_thread():
+            seen.append(o3d.utility.get_max_threads())
+        seen.append(o3d.utility.get_max_threads())  # the other thread still holds it
+        leave.set()
+        worker.join(10)
+        seen.append(o3d.utility.get_max_threads())
+    finally:
+        leave.set()
+        o3d.utility.set_max_threads(0 if before >= _cores() else before)
+    assert seen == [1, 1, _cores()]
+
+
+@pytest.mark.parametrize("value, expected", [("3", 3), ("0", None), ("", None), (" 2 ", 2)])
+def test_verification_threads_follow_pointface_threads(monkeypatch, value, expected):
+    from pointface.threads import _cores, verification_threads
+
+    monkeypatch.setenv("POINTFACE_THREADS", value)
+    assert verification_threads() == (expected or _cores())
+
+
+@pytest.mark.parametrize("value", ["two", "-1", "1.5"])
+def test_a_bad_pointface_threads_is_refused_in_one_line(monkeypatch, value):
+    from pointface.errors import InputError
+    from pointface.threads import verification_threads
+
+    monkeypatch.setenv("POINTFACE_THREADS", value)
+    with pytest.raises(InputError, match="POINTFACE_THREADS"):
+        verification_threads()
