@@ -667,7 +667,8 @@ def identify(probes, db_path, model_path, intrinsics, method, components, near, 
     person (or unknown), the evidence and its limit, the distance to the person's enrolled
     fits (in within-person standard deviations), the runner-up; a note when the head is pitched
     more than 10 deg beyond every enrolled frame of the best match (such probes are often
-    rejected: enrol frames at that pose). A probe without a plausible face answers "no face", never a person;
+    rejected; frames enrolled at that pose help, but also let strangers pass more often). A
+    probe without a plausible face answers "no face", never a person;
     one that cannot be read is reported. The gallery is only read (a trained identifier is
     cached in it when the file is writable; a read-only gallery works as well).
 

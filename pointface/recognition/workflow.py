@@ -85,7 +85,9 @@ class EnrolReport:
 # "Recognition"): genuine probes pitched at most 10 deg beyond the pitches of their best match's
 # enrolled frames were falsely rejected 7.4 % of the time (the gate's target is 5 %), 10-15 deg
 # beyond 26 %, 15-20 deg 73 %, further 95 %. So an answer says how far its probe lies beyond
-# the enrolled pitches of its best match, and notes it from POSE_NOTE_DEG on.
+# the enrolled pitches of its best match, and notes it from POSE_NOTE_DEG on. Enrolling more
+# poses is no cure: 5 frames spread over each sequence let 77 % of strangers' frames through
+# (docs/architecture.md, session 11), so the note says that too.
 POSE_NOTE_DEG = 10.0
 
 
@@ -145,7 +147,8 @@ def _with_pose_note(answer: ProbeAnswer, gallery: Gallery, enrolled: dict) -> Pr
         notes = (f"the head is pitched {pitch:+.0f} deg, {beyond:.0f} deg beyond every enrolled "
                  f"frame of {who} ({min(known):+.0f} to {max(known):+.0f} deg): identities this far "
                  f"from every enrolled pose are often rejected; if this is {printable(person)}, "
-                 "enrol frames at this pose",)
+                 "enrol frames at this pose (which also lets strangers pass more often: README, "
+                 "honest limits)",)
     return replace(answer, pitch_beyond_enrolled_deg=beyond, notes=notes)
 
 
