@@ -597,7 +597,7 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
       pointface enrol bob bob1.png bob2.png --db team.sqlite --workers 2
     """
     from .recognition.gallery import printable
-    from .recognition.workflow import enrol_files
+    from .recognition.workflow import POSE_NOTE_DEG, enrol_files
 
     import os
 
@@ -628,7 +628,10 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
                        "unchanged", err=True)
             sys.exit(EXIT_FIT_FAILED if report.refused else EXIT_BAD_INPUT)
         return
-    click.echo(f"enrolled {report.added} scan(s) of {printable(person)} in {gallery.path}")
+    low, high = report.pitch_range_deg
+    click.echo(f"enrolled {report.added} scan(s) of {printable(person)} in {gallery.path}; the "
+               f"person's frames are pitched {low:+.0f} to {high:+.0f} deg (identify notes probes "
+               f"pitched more than {POSE_NOTE_DEG:.0f} deg beyond)")
 
 
 @cli.command(context_settings=CONTEXT)

@@ -512,6 +512,11 @@ def test_identify_notes_a_real_probe_pitched_far_beyond_the_enrolled_frames(tmp_
         out = runner.invoke(cli, ["enrol", person, *(str(tmp_path / f"{person}_{f:02d}.png") for f in (0, 1, 2)),
                                   "--db", db, "-q"])
         assert out.exit_code == 0, out.output
+    from pointface.recognition.gallery import Gallery
+
+    # enrol says which pitches the person's frames cover (those identify's note is about)
+    pitches = [s["pose"]["rotation_deg"][0] for s in Gallery(db, readonly=True).scans("person04")]
+    assert f"frames are pitched {min(pitches):+.0f} to {max(pitches):+.0f} deg" in out.output
     near, far = str(tmp_path / "person01_03.png"), str(tmp_path / "person01_37.png")
     out = runner.invoke(cli, ["identify", near, far, "--db", db, "-q", "--json", str(tmp_path / "a.json")])
     assert out.exit_code == 0, out.output

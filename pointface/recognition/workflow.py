@@ -78,6 +78,9 @@ class EnrolReport:
     duplicates: list = field(default_factory=list)   # already enrolled for this person
     skipped: list = field(default_factory=list)      # (path, reason): unreadable
     refused: list = field(default_factory=list)      # (path, reason): no plausible face
+    # (lowest, highest) pitch in deg of all the person's enrolled frames after this enrolment:
+    # `identify` notes probes pitched more than POSE_NOTE_DEG beyond them
+    pitch_range_deg: tuple | None = None
 
 
 # Identity surfaces still move with the head's pitch (the fit's pose and the forehead's slope
@@ -205,6 +208,8 @@ def enrol_files(gallery: Gallery, person: str, paths, acquisition: Acquisition =
         report.duplicates += duplicates
     if report.added:  # train and calibrate now, not on the first probe
         gallery.identifier(DEFAULT_CLASSIFIER, DEFAULT_FRR, model)
+        pitches = [s["pose"]["rotation_deg"][0] for s in gallery.scans(person)]
+        report.pitch_range_deg = (float(min(pitches)), float(max(pitches)))
     return report
 
 
