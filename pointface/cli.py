@@ -589,7 +589,9 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
     in one transaction. Nothing stored: exit 2 (unreadable) or 3 (no face). Enrolling the same
     file twice for a person changes nothing and says so. The first enrolment fixes the
     gallery's model, method, components, band, intrinsics option and identity; later calls use
-    them, and other values are refused (fits made otherwise would not compare).
+    them, and other values are refused (fits made otherwise would not compare). It ends with
+    the head pitches the person's enrolled frames cover: identify notes probes pitched more
+    than 10 deg beyond them, which are often rejected.
 
     \b
     Examples:
