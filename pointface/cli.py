@@ -630,10 +630,12 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
                        "unchanged", err=True)
             sys.exit(EXIT_FIT_FAILED if report.refused else EXIT_BAD_INPUT)
         return
-    low, high = report.pitch_range_deg
-    click.echo(f"enrolled {report.added} scan(s) of {printable(person)} in {gallery.path}; the "
-               f"person's frames are pitched {low:+.0f} to {high:+.0f} deg (identify notes probes "
-               f"pitched more than {POSE_NOTE_DEG:.0f} deg beyond)")
+    covered = ""
+    if report.pitch_range_deg:
+        low, high = report.pitch_range_deg
+        covered = (f"; the person's frames are pitched {low:+.0f} to {high:+.0f} deg (identify "
+                   f"notes probes pitched more than {POSE_NOTE_DEG:.0f} deg beyond)")
+    click.echo(f"enrolled {report.added} scan(s) of {printable(person)} in {gallery.path}{covered}")
 
 
 @cli.command(context_settings=CONTEXT)

@@ -78,8 +78,8 @@ class EnrolReport:
     duplicates: list = field(default_factory=list)   # already enrolled for this person
     skipped: list = field(default_factory=list)      # (path, reason): unreadable
     refused: list = field(default_factory=list)      # (path, reason): no plausible face
-    # (lowest, highest) pitch in deg of all the person's enrolled frames after this enrolment:
-    # `identify` notes probes pitched more than POSE_NOTE_DEG beyond them
+    # (lowest, highest) pitch in deg of all the person's enrolled frames after this enrolment
+    # (None: no pose has a rotation): `identify` notes probes pitched more than POSE_NOTE_DEG beyond
     pitch_range_deg: tuple | None = None
 
 
@@ -92,6 +92,12 @@ class EnrolReport:
 # poses is no cure: 5 frames spread over each sequence let 77 % of strangers' frames through
 # (docs/architecture.md, session 11), so the note says that too.
 POSE_NOTE_DEG = 10.0
+
+
+def enrolled_pitches(gallery: Gallery, person: str) -> list:
+    """The head pitch (deg) of each of the person's enrolled frames; NaN where a (hand-edited)
+    pose has no rotation."""
+    return [(s["pose"].get("rotation_deg") or [np.nan])[0] for s in gallery.scans(person)]
 
 
 def pitch_beyond_enrolled(enrolled_pitch_deg, pitch_deg: float) -> float:
@@ -135,8 +141,8 @@ def _with_pose_note(answer: ProbeAnswer, gallery: Gallery, enrolled: dict) -> Pr
     """`answer` with how far its probe is pitched beyond the best match's enrolled frames
     (`enrolled` caches person -> their pitches, read once per person)."""
     person = answer.match.best
-    if person not in enrolled:  # a pose without a rotation (a hand-edited gallery) is unknown
-        enrolled[person] = [(s["pose"].get("rotation_deg") or [np.nan])[0] for s in gallery.scans(person)]
+    if person not in enrolled:
+        enrolled[person] = enrolled_pitches(gallery, person)
     pitches = enrolled[person]
     pitch = float(np.median([r.pose.rotation_deg[0] for r in answer.fits]))
     beyond = pitch_beyond_enrolled(pitches, pitch)
@@ -208,8 +214,8 @@ def enrol_files(gallery: Gallery, person: str, paths, acquisition: Acquisition =
         report.duplicates += duplicates
     if report.added:  # train and calibrate now, not on the first probe
         gallery.identifier(DEFAULT_CLASSIFIER, DEFAULT_FRR, model)
-        pitches = [s["pose"]["rotation_deg"][0] for s in gallery.scans(person)]
-        report.pitch_range_deg = (float(min(pitches)), float(max(pitches)))
+        known = [p for p in enrolled_pitches(gallery, person) if np.isfinite(p)]
+        report.pitch_range_deg = (float(min(known)), float(max(known))) if known else None
     return report
 
 
