@@ -29,6 +29,7 @@ from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -215,7 +216,7 @@ def segments(depth: DepthMap) -> tuple[np.ndarray, int]:
 
 
 def nose_candidates(depth: DepthMap, labels: np.ndarray, max_candidates: int,
-                    axis=None, frame_edges: bool = True) -> list[tuple[float, int, int]]:
+                    axis=None, frame_edges: bool = True, map=map) -> list[tuple[float, int, int]]:
     """(prominence mm, u, v) of the most prominent points of every head-sized segment, best
     first. Prominence: the segment's mean depth around the point (Gaussian, NOSE_CONTEXT_MM)
     minus the point's depth, less NOSE_NEARNESS per mm behind the nearest point close around
@@ -226,47 +227,56 @@ def nose_candidates(depth: DepthMap, labels: np.ndarray, max_candidates: int,
         `_depth_along`): a face turned by 45-60 degrees has its near cheek nearer the camera
         than its nose, and its nose stands out only along its own axis.
     frame_edges : no candidates within a sigma of the image's edges (beyond a frame's or a
-        user's crop's edge the scan is unknown; a face region's edges are our own cut)."""
-    from scipy.ndimage import find_objects, maximum_filter
+        user's crop's edge the scan is unknown; a face region's edges are our own cut).
+    map : how the segments are mapped (a thread pool's map: SciPy's filters and numpy release
+        the GIL); the candidates are the same whatever it is."""
+    from scipy.ndimage import find_objects
 
-    fx = depth.intrinsics.fx
-    found = []
-    for index, box in enumerate(find_objects(labels), start=1):
-        if box is None:
-            continue
-        mask = labels[box] == index
-        d = np.where(mask, depth.depth_mm[box], 0.0)
-        z = float(np.median(d[mask]))
-        if axis is not None:
-            d = np.where(mask, _depth_along(depth, box, axis), 0.0)
-        px_per_mm = fx / z
-        # A face is at least ~80 x 80 mm of one surface (less would be a hand, a lamp, a mug).
-        rows, cols = np.nonzero(mask)
-        if (np.ptp(cols) + 1) / px_per_mm < 80.0 or (np.ptp(rows) + 1) / px_per_mm < 80.0:
-            continue
-        if mask.sum() < 0.3 * (80.0 * px_per_mm) ** 2:
-            continue
-        sigma = NOSE_CONTEXT_MM * px_per_mm
-        window = max(3, int(round(2 * NEARNESS_WINDOW_MM * px_per_mm)) | 1)
-        surroundings, support, nearest = _surroundings(d, mask, sigma, window)
-        score = surroundings - d - NOSE_NEARNESS * np.where(mask, d - nearest, 0.0)
-        # Points with most of their surroundings missing lie on the rim (a profile's nose does
-        # too, but the start rotations of other candidates reach it); nor is the frame's edge a
-        # nose: what lies beyond it is unknown, not background.
-        score[~mask | (support < 0.4)] = -np.inf
-        edge = int(np.ceil(sigma)) if frame_edges else 0
-        rows0, cols0 = box[0].start, box[1].start
-        h, w = depth.shape
-        score[:max(edge - rows0, 0)] = -np.inf
-        score[:, :max(edge - cols0, 0)] = -np.inf
-        score[max(h - edge - rows0, 0):] = -np.inf
-        score[:, max(w - edge - cols0, 0):] = -np.inf
-        spacing = max(3, int(round(2 * NOSE_SPACING_MM * px_per_mm)) | 1)
-        peaks = (score == maximum_filter(score, size=spacing)) & (score > MIN_PROMINENCE_MM)
-        for v, u in zip(*np.nonzero(peaks)):
-            found.append((float(score[v, u]), int(u + cols0), int(v + rows0)))
+    boxes = [(index, box) for index, box in enumerate(find_objects(labels), start=1) if box is not None]
+    # The largest first, so that a pool starts on a whole frame's wall before the person.
+    boxes.sort(key=lambda ib: -(ib[1][0].stop - ib[1][0].start) * (ib[1][1].stop - ib[1][1].start))
+    found = [c for cs in map(lambda ib: _segment_candidates(depth, labels, *ib, axis, frame_edges), boxes)
+             for c in cs]
     found.sort(reverse=True)
     return found[:max_candidates]
+
+
+def _segment_candidates(depth: DepthMap, labels: np.ndarray, index: int, box, axis,
+                        frame_edges: bool) -> list[tuple[float, int, int]]:
+    """`nose_candidates` of one segment (its label and bounding box), unsorted."""
+    from scipy.ndimage import maximum_filter
+
+    fx = depth.intrinsics.fx
+    mask = labels[box] == index
+    d = np.where(mask, depth.depth_mm[box], 0.0)
+    z = float(np.median(d[mask]))
+    if axis is not None:
+        d = np.where(mask, _depth_along(depth, box, axis), 0.0)
+    px_per_mm = fx / z
+    # A face is at least ~80 x 80 mm of one surface (less would be a hand, a lamp, a mug).
+    rows, cols = np.nonzero(mask)
+    if (np.ptp(cols) + 1) / px_per_mm < 80.0 or (np.ptp(rows) + 1) / px_per_mm < 80.0:
+        return []
+    if mask.sum() < 0.3 * (80.0 * px_per_mm) ** 2:
+        return []
+    sigma = NOSE_CONTEXT_MM * px_per_mm
+    window = max(3, int(round(2 * NEARNESS_WINDOW_MM * px_per_mm)) | 1)
+    surroundings, support, nearest = _surroundings(d, mask, sigma, window)
+    score = surroundings - d - NOSE_NEARNESS * np.where(mask, d - nearest, 0.0)
+    # Points with most of their surroundings missing lie on the rim (a profile's nose does
+    # too, but the start rotations of other candidates reach it); nor is the frame's edge a
+    # nose: what lies beyond it is unknown, not background.
+    score[~mask | (support < 0.4)] = -np.inf
+    edge = int(np.ceil(sigma)) if frame_edges else 0
+    rows0, cols0 = box[0].start, box[1].start
+    h, w = depth.shape
+    score[:max(edge - rows0, 0)] = -np.inf
+    score[:, :max(edge - cols0, 0)] = -np.inf
+    score[max(h - edge - rows0, 0):] = -np.inf
+    score[:, max(w - edge - cols0, 0):] = -np.inf
+    spacing = max(3, int(round(2 * NOSE_SPACING_MM * px_per_mm)) | 1)
+    peaks = (score == maximum_filter(score, size=spacing)) & (score > MIN_PROMINENCE_MM)
+    return [(float(score[v, u]), int(u + cols0), int(v + rows0)) for v, u in zip(*np.nonzero(peaks))]
 
 
 def _depth_along(depth: DepthMap, box, axis) -> np.ndarray:
@@ -356,22 +366,29 @@ def nose_prominence(face: DepthMap, point_mm: np.ndarray, radius_mm: float = 15.
     return 0.0 if near is None else near[0]
 
 
+@lru_cache(maxsize=4)
+def _aligned_face(model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The mean face's inner-crop vertices that quick alignments use (about FACE_POINTS), their
+    unit normals, and the nose anchor, in the camera's axes but unposed: once per model (the
+    normals of a whole mean face cost 4 ms, a localisation 0.2 s)."""
+    from .mesh import vertex_normals
+
+    inner = np.flatnonzero(model.regions["inner_face"])
+    stride = max(1, len(inner) // FACE_POINTS)
+    normals = vertex_normals(model.mean, model.triangles)
+    return (model.mean[inner[::stride]] @ MODEL_TO_CAMERA.T, normals[inner[::stride]] @ MODEL_TO_CAMERA.T,
+            model.mean[model.nose_anchor] @ MODEL_TO_CAMERA.T)
+
+
 class _Verifier:
     """Aligns the mean face's inner crop at a candidate and scores it against the depth map
     (facing_only: align only the vertices that face the camera in the current pose)."""
 
     def __init__(self, depth: DepthMap, model, options: LocaliseOptions, facing_only: bool = False):
-        from .mesh import vertex_normals
-
         self.depth = depth
         self.options = options
         self.facing_only = facing_only
-        inner = np.flatnonzero(model.regions["inner_face"])
-        stride = max(1, len(inner) // FACE_POINTS)
-        normals = vertex_normals(model.mean, model.triangles)
-        self.vertices = model.mean[inner[::stride]] @ MODEL_TO_CAMERA.T   # camera axes, unposed
-        self.vertex_normals = normals[inner[::stride]] @ MODEL_TO_CAMERA.T
-        self.tip = model.mean[model.nose_anchor] @ MODEL_TO_CAMERA.T
+        self.vertices, self.vertex_normals, self.tip = _aligned_face(model)
         self._targets = {}
 
     def _target(self, u: int, v: int):
@@ -535,7 +552,8 @@ def localise(depth: DepthMap, model, options: LocaliseOptions = LocaliseOptions(
                                                            pool.map(along, options.profile_yaws_deg))
                       for c in candidates]
         else:
-            starts = [(*c, yaw) for c in nose_candidates(cleaned, labels, options.max_candidates)
+            starts = [(*c, yaw) for c in nose_candidates(cleaned, labels, options.max_candidates,
+                                                         map=pool.map)
                       for yaw in options.yaw_starts_deg]
         if not starts:
             return Localisation((), (), ("no surface of a head's size stands out like a nose",),

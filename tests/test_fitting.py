@@ -96,6 +96,30 @@ def test_gauss_newton_gradient_matches_finite_differences(procedural_model):
     np.testing.assert_allclose(jtr, numeric, rtol=2e-3, atol=1e-3 * np.abs(jtr).max())
 
 
+def test_a_problem_renders_each_instance_afresh_though_it_keeps_the_last_scene(procedural_model):
+    """FitProblem keeps the last posed instance's ray-casting scene (a fit's metrics and checks
+    cast at the same one): another instance must get its own, the same one the kept scene."""
+    from dataclasses import replace as moved
+
+    from pointface.fitting.problem import FitProblem
+    from pointface.render import DepthRenderer
+
+    face, start, _ = _located(procedural_model, 21)
+    problem = FitProblem(face, procedural_model, FitOptions(components=5), 100.0)
+    other = moved(start, translation_mm=tuple(np.add(start.translation_mm, (0.0, 0.0, 5.0))))
+    alpha = np.full(5, 0.5)
+
+    def fresh(pose, coefficients):
+        return DepthRenderer(face.intrinsics, problem.u, problem.v).render(
+            problem.posed(pose, coefficients), problem.triangles)
+
+    first = problem.render(start, np.zeros(5))
+    for pose, coefficients in ((other, alpha), (start, np.zeros(5)), (start, alpha)):
+        np.testing.assert_array_equal(problem.render(pose, coefficients), fresh(pose, coefficients))
+    assert problem.posed_scene(start, alpha)[1] is problem.posed_scene(start, alpha)[1]
+    np.testing.assert_array_equal(first, fresh(start, np.zeros(5)))
+
+
 def test_coarse_alignment_holds_a_turned_face_under_hair(ict_model):
     """Yaw -19 deg and 10 mm of hair: plain point-to-plane ICP once leapt off this face."""
     from pointface.fitting.icp import coarse_align

@@ -55,6 +55,19 @@ def test_a_face_moved_a_little_keeps_its_surface(default_model):
     assert np.percentile(kept, 90) < 0.3 and kept.max() < 1.0, (np.percentile(kept, 90), kept.max())
 
 
+def test_the_surface_takes_the_whole_meshs_normals_from_the_triangles_around_it(default_model):
+    """The layout builds a fitted instance's normals on the triangles around its vertices only:
+    they must be the whole mesh's normals there, to the bit."""
+    from pointface.mesh import vertex_normals
+
+    layout = surface_layout(default_model)
+    shape = default_model.instance(np.linspace(-2, 2, default_model.n_components))
+    whole = vertex_normals(shape, default_model.triangles)[layout.vertices]
+    assert np.array_equal(layout.normals(shape[layout.around])[layout.at], whole)
+    assert np.array_equal(layout.mean_normals, vertex_normals(default_model.mean,
+                                                              default_model.triangles)[layout.vertices])
+
+
 def test_the_population_of_surfaces_has_no_rigid_part(default_model):
     """The gate's population covariance is made of surfaces like the fits' (the rigid part out),
     and the space it is compared in is what the rigid part leaves."""

@@ -1,4 +1,5 @@
 import time
+from dataclasses import replace
 
 import h5py
 import numpy as np
@@ -150,7 +151,7 @@ def test_a_landmark_table_of_another_mesh_is_dropped(tmp_path):
     from pointface.models.conform import conform
 
     face = load_model("default")
-    wrong = MorphableModel(**{**face.__dict__, "landmarks": {"nose_tip": 8319, "eye_outer_left": 5}})
+    wrong = replace(face, landmarks={"nose_tip": 8319, "eye_outer_left": 5})
     model = conform(wrong, "test")
     assert model.landmarks == face.landmarks  # carried over from the reference face: the same face
     assert any("dropped" in n for n in model.notes)

@@ -244,7 +244,7 @@ def test_truth_of_a_scene_is_json(procedural_model):
 
 def test_full_scene_without_landmarks(procedural_model):
     # A model without landmark names: the guesses from the nose tip must place everything.
-    bare = type(procedural_model)(**{**procedural_model.__dict__, "landmarks": {}})
+    bare = replace(procedural_model, landmarks={})
     plain, _ = scan(bare)
     image, _ = scan(bare, Scene(torso=True, backdrop="chair", glasses=True, beard_mm=10, fringe_mm=10,
                                 hand=True))

@@ -68,7 +68,9 @@ class SurfaceLayout:
     n_cells: int
     mean: np.ndarray          # (m, 3) the mean face at those vertices
     mean_normals: np.ndarray  # (m, 3) its unit normals
-    normals: VertexNormals    # of the whole mesh (the fitted instance's)
+    around: np.ndarray        # (a,) the vertices of every triangle that touches one of them
+    at: np.ndarray            # (m,) where each of `vertices` is in `around`
+    normals: VertexNormals    # of those triangles, on `around` (a fitted instance's normals there)
     without_rigid: np.ndarray  # (n_cells, n_cells) projection off the heights a rigid motion makes
     space: np.ndarray          # (n_cells, n_cells - 6) orthonormal basis of what it leaves
 
@@ -83,20 +85,26 @@ class SurfaceLayout:
 def surface_layout(model: MorphableModel) -> SurfaceLayout:
     """The cells of `model`'s inner face above the mouth (models are compared by identity: a
     gallery holds fits of one model, whose fingerprint it checks)."""
-    normals = VertexNormals(model.triangles, model.n_vertices)
     tip = model.mean[model.nose_tip]
     rel = model.mean - tip
     use = np.flatnonzero(model.regions["inner_face"] & (rel[:, 1] > -BELOW_NOSE_MM))
+    # The fitted instance is needed only on the triangles around the cells' vertices (their
+    # normals are the whole mesh's there: the same triangles, in the same order).
+    touching = model.triangles[np.isin(model.triangles, use).any(axis=1)]
+    around = np.unique(touching)
+    normals = VertexNormals(np.searchsorted(around, touching), len(around))
+    at = np.searchsorted(around, use)
     key = np.floor(rel[use, :2] / CELL_MM).astype(np.int64)
     _, cells = np.unique(key, axis=0, return_inverse=True)
     cells = cells.ravel()
     n_cells = int(cells.max()) + 1 if len(use) else 0
-    mean_normals = normals(model.mean)[use]
+    mean_normals = normals(model.mean[around])[at]
     rigid = rigid_motion(rel[use], mean_normals, cells, n_cells)
     without_rigid = np.eye(n_cells) - rigid @ np.linalg.pinv(rigid) if n_cells else np.eye(0)
     values, vectors = np.linalg.eigh(without_rigid)
     return SurfaceLayout(vertices=use, cells=cells, n_cells=n_cells, mean=model.mean[use],
-                         mean_normals=mean_normals, normals=normals, without_rigid=without_rigid,
+                         mean_normals=mean_normals, around=around, at=at, normals=normals,
+                         without_rigid=without_rigid,
                          space=vectors[:, values > 0.5])
 
 
@@ -125,9 +133,9 @@ def identity_surface(scan: DepthMap | ScanSurface, model: MorphableModel, pose: 
     alpha = np.asarray(alpha, float)
     beta = np.zeros(0) if beta is None else np.asarray(beta, float)
     neutral = model.instance(alpha, vertices=idx)
-    fitted_all = model.instance(alpha, beta if len(beta) else None)
-    fitted = fitted_all[idx]
-    n = layout.normals(fitted_all)[idx]
+    fitted_around = model.instance(alpha, beta if len(beta) else None, vertices=layout.around)
+    fitted = fitted_around[layout.at]
+    n = layout.normals(fitted_around)[layout.at]
     camera = pose.apply(fitted)
     rays = camera / np.maximum(np.linalg.norm(camera, axis=1, keepdims=True), 1e-9)
     facing = np.sum((n @ (pose.rotation @ MODEL_TO_CAMERA).T) * rays, axis=1) < -MIN_FACING

@@ -6,7 +6,7 @@ pixel (delta_r, eq. 5.1 with the depth band's range in place of 255 grey levels)
 """
 from __future__ import annotations
 
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -16,7 +16,7 @@ from ..errors import InputError
 from ..mesh import VertexNormals
 from ..models import MorphableModel
 from ..pose import Pose
-from ..render import DepthRenderer
+from ..render import DepthRenderer, mesh_scene
 from .result import FitOptions
 from .surface import ScanSurface
 
@@ -29,29 +29,19 @@ class FitProblem:
         self.model = model
         self.options = options
         self.range_mm = float(range_mm)
-        crop = np.flatnonzero(model.regions["crop"])
-        self.crop = crop
-        keep = np.isin(model.triangles, crop).all(axis=1)
-        remap = -np.ones(model.n_vertices, dtype=np.int64)
-        remap[crop] = np.arange(len(crop))
-        self.triangles = remap[model.triangles[keep]].astype(np.int32)
-        self.vertex_normals = VertexNormals(self.triangles, len(crop))
         from .result import default_components
 
         wanted = default_components(options.method) if options.components is None else options.components
         self.components = min(int(wanted), model.n_components)
         self.n_expressions = model.n_expressions if options.expression else 0
-        self.mean = model.mean[crop]
-        self.shape_block = model.component_block(self.components, crop) * model.sigma[:self.components]
-        self.expression_block = None
-        if self.n_expressions:
-            eb = model.expression_basis.reshape(model.n_vertices, 3, -1)[crop]
-            self.expression_block = eb * model.expression_sigma
+        (self.crop, self.triangles, self.vertex_normals, self.mean, self.shape_block,
+         self.expression_block) = _crop_layout(model, self.components, self.n_expressions)
         v, u = np.nonzero(scan.valid)
         self.u, self.v = u, v
         self.scan_depth = scan.depth_mm[v, u]
         self.renderer = DepthRenderer(scan.intrinsics, u, v)
         self.landmark_index, self.landmark_targets = self._landmarks(options.landmarks_px)
+        self._last_scene = None
 
     @cached_property
     def surface(self) -> ScanSurface:
@@ -93,9 +83,18 @@ class FitProblem:
     def posed(self, pose: Pose, alpha, expression=None) -> np.ndarray:
         return pose.apply(self.shape(alpha, expression))
 
+    def posed_scene(self, pose: Pose, alpha, expression=None):
+        """The posed crop (m, 3) and its Open3D ray-casting scene. The last pair is kept: a fit's
+        metrics and its checks cast rays at the same instance, and building the scene is most
+        of a cast (5 ms of a 5.5 ms cast on ICT's crop)."""
+        x = self.posed(pose, alpha, expression)
+        if self._last_scene is None or not np.array_equal(self._last_scene[0], x):
+            self._last_scene = (x, mesh_scene(x, self.triangles))
+        return self._last_scene
+
     def render(self, pose: Pose, alpha, expression=None) -> np.ndarray:
         """Model depth (NaN = no hit) at each valid scan pixel."""
-        return self.renderer.render(self.posed(pose, alpha, expression), self.triangles)
+        return self.renderer.render_scene(self.posed_scene(pose, alpha, expression)[1])
 
     def metrics(self, pose: Pose, alpha, expression=None) -> dict:
         """The thesis's errors of one candidate over the valid scan pixels."""
@@ -129,3 +128,26 @@ class FitProblem:
         weighted reference-point distance (thesis eq. 7.2)."""
         m = self.metrics(pose, alpha, expression)
         return m["mean_abs_mm"] + self.options.landmark_weight * m.get("landmark_error_mm", 0.0)
+
+
+@lru_cache(maxsize=8)
+def _crop_layout(model: MorphableModel, components: int, n_expressions: int) -> tuple:
+    """What a fit needs of the model's fixed crop (thesis 4.6), built once per model and size
+    (models are compared by identity, as in identity_surface.surface_layout): the crop's vertex
+    indices, its triangles renumbered, their normals operator, the crop's mean (m, 3) and its
+    shape and expression blocks (m, 3, k) and (m, 3, e) or None, scaled to sigmas. Read-only."""
+    crop = np.flatnonzero(model.regions["crop"])
+    keep = np.isin(model.triangles, crop).all(axis=1)
+    remap = -np.ones(model.n_vertices, dtype=np.int64)
+    remap[crop] = np.arange(len(crop))
+    triangles = remap[model.triangles[keep]].astype(np.int32)
+    shape_block = model.component_block(components, crop) * model.sigma[:components]
+    expression_block = None
+    if n_expressions:
+        eb = model.expression_basis.reshape(model.n_vertices, 3, -1)[crop]
+        expression_block = eb * model.expression_sigma
+    arrays = (crop, triangles, model.mean[crop], shape_block, expression_block)
+    for a in arrays:
+        if a is not None:
+            a.setflags(write=False)
+    return crop, triangles, VertexNormals(triangles, len(crop)), *arrays[2:]

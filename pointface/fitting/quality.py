@@ -75,13 +75,12 @@ def noise_factor(z_mm: float) -> float:
 def _inner_face_residuals(problem, pose: Pose, alpha, beta):
     """Point-to-plane residuals (m,) of the visible, facing inner-face vertices that have a scan
     partner, the partner points (m, 3), and the count of visible vertices."""
-    from ..render import depth_along_rays, mesh_scene
+    from ..render import depth_along_rays
 
-    x = problem.posed(pose, alpha, beta if len(beta) else None)
+    x, scene = problem.posed_scene(pose, alpha, beta)
     normals = problem.vertex_normals(x)
     inner = problem.model.regions["inner_face"][problem.crop]
     facing = inner & (np.sum(normals * x, axis=1) < 0)
-    scene = mesh_scene(x, problem.triangles)
     hit = depth_along_rays(scene, x / x[:, 2:3])
     visible = facing & (hit >= x[:, 2] - 2.0)
     ok, p, n = problem.surface.lookup(x[visible])

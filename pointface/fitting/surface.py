@@ -66,11 +66,16 @@ class ScanSurface:
         ok = inside.copy()
         depth = np.zeros(len(x))
         normal = np.zeros((len(x), 3))
-        for du, dv, wt in ((0, 0, (1 - fu) * (1 - fv)), (1, 0, fu * (1 - fv)),
-                           (0, 1, (1 - fu) * fv), (1, 1, fu * fv)):
-            ok &= usable[v0 + dv, u0 + du]
-            depth += wt[:, 0] * self.depth[v0 + dv, u0 + du]
-            normal += wt * self.normals[v0 + dv, u0 + du]
+        # Flat pixel indices: one gather per corner and array (Gauss-Newton looks up every
+        # iteration; 2-D fancy indexing took twice as long).
+        corner = v0 * w + u0
+        usable, depths, normals = usable.ravel(), self.depth.ravel(), self.normals.reshape(-1, 3)
+        for step, wt in ((0, (1 - fu) * (1 - fv)), (1, fu * (1 - fv)),
+                         (w, (1 - fu) * fv), (w + 1, fu * fv)):
+            at = corner + step
+            ok &= usable[at]
+            depth += wt[:, 0] * depths[at]
+            normal += wt * normals[at]
         normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
         points = x / z[:, None] * depth[:, None]
         return ok, points, normal

@@ -2,7 +2,8 @@
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 
@@ -54,9 +55,11 @@ class MorphableModel:
     def n_expressions(self) -> int:
         return 0 if self.expression_basis is None else self.expression_basis.shape[1]
 
-    @property
+    @cached_property
     def fingerprint(self) -> str:
-        """A short hash of the geometry (mean, basis, sigma, triangles): same model, same print."""
+        """A short hash of the geometry (mean, basis, sigma, triangles): same model, same print.
+        Hashed once per model object (6 ms for ICT, every fit asked for it): a model is frozen,
+        its arrays are not edited in place."""
         h = hashlib.sha256()
         for a in (self.mean, self.basis, self.sigma, self.triangles):
             h.update(np.ascontiguousarray(a, dtype=np.float32 if a.dtype.kind == "f" else np.int64)
@@ -176,7 +179,7 @@ def with_default_regions(model: MorphableModel) -> MorphableModel:
     if "inner_face" not in regions:
         regions["inner_face"] = regions["crop"] & crop_by_depth(model.mean, tip,
                                                                 INNER_FACE_RADIUS_MM, 60.0)
-    return MorphableModel(**{**model.__dict__, "regions": regions})
+    return replace(model, regions=regions)
 
 
 def orthonormalise(basis: np.ndarray, sigma: np.ndarray, source: str) -> tuple[np.ndarray, np.ndarray]:
