@@ -53,13 +53,13 @@ class FitProblem:
             return np.zeros(0, int), np.zeros((0, 3))
         index, targets = [], []
         ox, oy = self.scan.offset
-        crop_pos = {int(c): i for i, c in enumerate(self.crop)}
         for name, (u, v) in landmarks_px.items():
             if name not in self.model.landmarks:
                 raise InputError(f"reference point {name!r}: this model has no such landmark "
                                  f"(it has {', '.join(sorted(self.model.landmarks))})")
             vertex = int(self.model.landmarks[name])
-            if vertex not in crop_pos:
+            position = int(np.searchsorted(self.crop, vertex))  # the crop's indices are sorted
+            if position == len(self.crop) or self.crop[position] != vertex:
                 continue  # outside the fitted crop: it cannot be matched
             cu, cv = int(round(u - ox)), int(round(v - oy))
             h, w = self.scan.shape
@@ -68,7 +68,7 @@ class FitProblem:
             if not (0 <= cu < w and 0 <= cv < h) or window.size == 0:
                 raise InputError(f"reference point {name!r} at ({u:g}, {v:g}) has no depth in the "
                                  "face region")
-            index.append(crop_pos[vertex])
+            index.append(position)
             targets.append(backproject(self.scan.intrinsics, np.array([u - ox]), np.array([v - oy]),
                                        np.array([np.median(window)]))[0])
         return np.asarray(index, int), np.asarray(targets).reshape(-1, 3)
