@@ -102,6 +102,7 @@ def run_faces(truth_name, truth_model, fit_name, fit_model, n, seed0, components
                "status": result.status, "fit_s": seconds, "reasons": "; ".join(result.reasons),
                "occluders": "+".join(n for n, on in (("fringe", scene.fringe_mm), ("beard", scene.beard_mm),
                                                       ("glasses", scene.glasses), ("hand", scene.hand)) if on)}
+        row["nose_hidden"] = nose_hidden(depth, truth)
         if result.shape_coefficients:
             if truth_model is fit_model:
                 row["shape_rmse_mm"] = shape_rmse(fit_model, result.shape_coefficients,
@@ -113,6 +114,36 @@ def run_faces(truth_name, truth_model, fit_name, fit_model, n, seed0, components
         print(f"{truth_name}->{fit_name} {i:3d} {camera} yaw {row['yaw_abs_deg']:4.0f} "
               f"z {row['nose_depth_mm']:5.0f} {result.status:11s} rmse {row.get('shape_rmse_mm', np.nan):5.2f} "
               f"surf {row.get('surface_rms_mm', np.nan):5.2f} {seconds:.2f} s {row['occluders']} {row['reasons'][:90]}", flush=True)
+    return pd.DataFrame(rows)
+
+
+def nose_hidden(depth, truth, margin_mm=10.0) -> bool:
+    """Whether the camera does not see the true nose tip: no depth at its pixel, or something
+    (a hand, mostly) more than margin_mm in front of it there."""
+    nose = np.asarray(truth["nose_tip_mm"], float)
+    k = depth.intrinsics
+    u, v = int(round(k.fx * nose[0] / nose[2] + k.cx)), int(round(k.fy * nose[1] / nose[2] + k.cy))
+    h, w = depth.shape
+    if not (0 <= u < w and 0 <= v < h):
+        return True
+    seen = depth.depth_mm[v, u]
+    return bool(seen <= 0 or seen < nose[2] - margin_mm)
+
+
+def occluder_table(table, yaw_limit=45.0):
+    """Scans within yaw_limit by what covers the face: a hand over the nose tip, a hand beside
+    it, only a fringe, beard or glasses, nothing."""
+    t = table[table.yaw_abs_deg <= yaw_limit]
+    hand = t.occluders.str.contains("hand")
+    groups = {"a hand, the nose tip hidden": hand & t.nose_hidden,
+              "a hand, the nose tip seen": hand & ~t.nose_hidden,
+              "fringe, beard or glasses only": ~hand & (t.occluders != ""),
+              "nothing over the face": t.occluders == ""}
+    rows = []
+    for name, m in groups.items():
+        ok = t[m & (t.status == "ok")]
+        rows.append({"|yaw| <= 45 deg": name, "scans": int(m.sum()), "ok": len(ok),
+                     "median shape RMSE mm (ok)": round(float(ok.shape_rmse_mm.median()), 2) if len(ok) else ""})
     return pd.DataFrame(rows)
 
 
@@ -168,7 +199,8 @@ def main():
         t.to_csv(out / f"hard_sim_{name}.csv", index=False)
         tables[name] = t
         sections.append(f"### {name} faces fitted with {name} (in span: the best case)\n\n"
-                        + markdown_table(yaw_table(t)) + "\n\n" + markdown_table(depth_table(t)))
+                        + markdown_table(yaw_table(t)) + "\n\n" + markdown_table(depth_table(t))
+                        + "\n\n" + markdown_table(occluder_table(t)))
     span_rows = []
     half = max(n // 2, 5)
     inside = run_faces("ICT, first 10 modes", ict, "ICT, 10 components", ict, half, 8000,

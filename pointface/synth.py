@@ -74,7 +74,9 @@ class Scene:
     fringe_mm : hair over the forehead down to the brows, with a ragged lower edge (0 = none).
     beard_mm : hair over chin, jaw and cheeks below the mouth corners (0 = none).
     glasses : a frame 12-18 mm in front of the eye corners; the lenses are holes on half the draws.
-    hand : a 90 x 180 x 30 mm hand 20-60 mm in front of a cheek, the mouth or the chin.
+    hand : a 90 x 180 x 30 mm hand 20-60 mm in front of a cheek, the mouth or the chin; its
+        width often reaches over the nose tip too (benchmarks/hard_sim.py counts the frames
+        where the camera sees the hand there).
     """
 
     camera: str = "kinect-v1"
@@ -595,7 +597,10 @@ def _temple(face: _Face, hinge: np.ndarray, side: float, ear_z: float) -> np.nda
 
 def _hand(shape, face: _Face, rng):
     """A hand (an ellipsoid 90 x 180 x 30 mm) in the model frame over a cheek, the mouth or the
-    chin, its palm 20-60 mm in front of the skin there and clear of the nose: (mesh, draws)."""
+    chin, its palm 20-60 mm in front of the skin there: (mesh, draws). Its length reaches away
+    from the nose tip, but its width does not keep clear of it: over the mouth (the hand lying
+    sideways) or turned, it often hides the nose tip from the camera. Kept so: a hand over the
+    nose is a case a real frame can hold, and the benchmarks report it apart."""
     p = face.points
     target = str(rng.choice(["cheek", "mouth", "chin"]))
     side = "right" if rng.random() < 0.5 else "left"
