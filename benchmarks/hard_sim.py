@@ -118,16 +118,18 @@ def run_faces(truth_name, truth_model, fit_name, fit_model, n, seed0, components
 
 
 def nose_hidden(depth, truth, margin_mm=10.0) -> bool:
-    """Whether the camera does not see the true nose tip: no depth at its pixel, or something
-    (a hand, mostly) more than margin_mm in front of it there."""
+    """Whether the camera does not see the true nose tip: outside the frame, no depth around
+    its pixel, or the median depth of the 3 x 3 pixels there more than margin_mm in front of it
+    (a hand, mostly; the median keeps a noisy or quantised pixel from counting)."""
     nose = np.asarray(truth["nose_tip_mm"], float)
     k = depth.intrinsics
     u, v = int(round(k.fx * nose[0] / nose[2] + k.cx)), int(round(k.fy * nose[1] / nose[2] + k.cy))
     h, w = depth.shape
     if not (0 <= u < w and 0 <= v < h):
         return True
-    seen = depth.depth_mm[v, u]
-    return bool(seen <= 0 or seen < nose[2] - margin_mm)
+    window = depth.depth_mm[max(v - 1, 0):v + 2, max(u - 1, 0):u + 2]
+    window = window[window > 0]
+    return bool(window.size == 0 or np.median(window) < nose[2] - margin_mm)
 
 
 def occluder_table(table, yaw_limit=45.0):
@@ -142,7 +144,7 @@ def occluder_table(table, yaw_limit=45.0):
     rows = []
     for name, m in groups.items():
         ok = t[m & (t.status == "ok")]
-        rows.append({"|yaw| <= 45 deg": name, "scans": int(m.sum()), "ok": len(ok),
+        rows.append({f"|yaw| <= {yaw_limit:g} deg": name, "scans": int(m.sum()), "ok": len(ok),
                      "median shape RMSE mm (ok)": round(float(ok.shape_rmse_mm.median()), 2) if len(ok) else ""})
     return pd.DataFrame(rows)
 

@@ -216,7 +216,7 @@ def segments(depth: DepthMap) -> tuple[np.ndarray, int]:
 
 
 def nose_candidates(depth: DepthMap, labels: np.ndarray, max_candidates: int,
-                    axis=None, frame_edges: bool = True, map=map) -> list[tuple[float, int, int]]:
+                    axis=None, frame_edges: bool = True, mapper=map) -> list[tuple[float, int, int]]:
     """(prominence mm, u, v) of the most prominent points of every head-sized segment, best
     first. Prominence: the segment's mean depth around the point (Gaussian, NOSE_CONTEXT_MM)
     minus the point's depth, less NOSE_NEARNESS per mm behind the nearest point close around
@@ -228,14 +228,15 @@ def nose_candidates(depth: DepthMap, labels: np.ndarray, max_candidates: int,
         than its nose, and its nose stands out only along its own axis.
     frame_edges : no candidates within a sigma of the image's edges (beyond a frame's or a
         user's crop's edge the scan is unknown; a face region's edges are our own cut).
-    map : how the segments are mapped (a thread pool's map: SciPy's filters and numpy release
+    mapper : how the segments are mapped (a thread pool's map: SciPy's filters and numpy release
         the GIL); the candidates are the same whatever it is."""
     from scipy.ndimage import find_objects
 
     boxes = [(index, box) for index, box in enumerate(find_objects(labels), start=1) if box is not None]
     # The largest first, so that a pool starts on a whole frame's wall before the person.
     boxes.sort(key=lambda ib: -(ib[1][0].stop - ib[1][0].start) * (ib[1][1].stop - ib[1][1].start))
-    found = [c for cs in map(lambda ib: _segment_candidates(depth, labels, *ib, axis, frame_edges), boxes)
+    found = [c for cs in mapper(lambda ib: _segment_candidates(depth, labels, *ib, axis, frame_edges),
+                                boxes)
              for c in cs]
     found.sort(reverse=True)
     return found[:max_candidates]
@@ -370,7 +371,9 @@ def nose_prominence(face: DepthMap, point_mm: np.ndarray, radius_mm: float = 15.
 def _aligned_face(model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The mean face's inner-crop vertices that quick alignments use (about FACE_POINTS), their
     unit normals, and the nose anchor, in the camera's axes but unposed: once per model (the
-    normals of a whole mean face cost 4 ms, a localisation 0.2 s)."""
+    normals of a whole mean face cost 4 ms, a localisation 0.2 s). Shared by the verification
+    threads, which only read them (writable all the same: Open3D's Vector3dVector refuses
+    read-only arrays)."""
     from .mesh import vertex_normals
 
     inner = np.flatnonzero(model.regions["inner_face"])
@@ -535,10 +538,12 @@ def localise(depth: DepthMap, model, options: LocaliseOptions = LocaliseOptions(
     """
     cleaned = clean(depth)
     labels, n_segments = segments(cleaned)
-    # Candidates and their alignments are verified on as many Python threads as there are cores
-    # (Open3D's registration and SciPy's filters release the GIL). Each ICP still runs on one
-    # Open3D thread (held here once for all of them) and `map` keeps the order, so the result is
-    # the same to the bit whatever the number of threads.
+    # Candidates are found (per segment, or per turned axis) and their alignments verified on as
+    # many Python threads as there are cores (Open3D's registration and SciPy's filters release
+    # the GIL). Each ICP still runs on one Open3D thread (held here once for all of them) and
+    # `map` keeps the order, so the result is the same to the bit whatever the number of threads.
+    # The profile pass maps its two axes, each of which maps its segments in turn (not on the
+    # pool: a task waiting on tasks of its own pool could wait for ever).
     with one_open3d_thread(), ThreadPoolExecutor(verification_threads()) as pool:
         # (prominence, u, v, start yaw): the most prominent points in depth with every start
         # rotation or, for faces turned further, those most prominent along a turned axis with
@@ -553,7 +558,7 @@ def localise(depth: DepthMap, model, options: LocaliseOptions = LocaliseOptions(
                       for c in candidates]
         else:
             starts = [(*c, yaw) for c in nose_candidates(cleaned, labels, options.max_candidates,
-                                                         map=pool.map)
+                                                         mapper=pool.map)
                       for yaw in options.yaw_starts_deg]
         if not starts:
             return Localisation((), (), ("no surface of a head's size stands out like a nose",),

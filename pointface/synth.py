@@ -75,8 +75,8 @@ class Scene:
     beard_mm : hair over chin, jaw and cheeks below the mouth corners (0 = none).
     glasses : a frame 12-18 mm in front of the eye corners; the lenses are holes on half the draws.
     hand : a 90 x 180 x 30 mm hand 20-60 mm in front of a cheek, the mouth or the chin; its
-        width often reaches over the nose tip too (benchmarks/hard_sim.py counts the frames
-        where the camera sees the hand there).
+        width often reaches over the nose tip too (benchmarks/hard_sim.py reports the frames
+        whose nose tip the camera does not see apart).
     """
 
     camera: str = "kinect-v1"

@@ -20,7 +20,8 @@ only the ICPs) and workers no slower (they had no idle core to gain from).
 
 Hypotheses (session 11). The cores are used across a fit's quick alignments instead
 (`verification_threads`): the localiser aligns its 30-40 candidate placements on as many Python
-threads as there are cores (Open3D's registration and SciPy's filters release the GIL), each ICP
+threads as there are cores (Open3D's registration and SciPy's filters release the GIL; since
+session 12 the frontal pass's segments also get their prominence maps on them), each ICP
 still on one Open3D thread and the hypotheses collected in their order, so a fit is the same to
 the bit on one thread or several. Measured (docs/architecture.md, session 11): the localisation
 of a hard 640x480 frame 0.27 -> 0.19 s in one process. Workers (`--workers`, local Dask) verify

@@ -98,15 +98,16 @@ def test_gauss_newton_gradient_matches_finite_differences(procedural_model):
 
 def test_a_problem_renders_each_instance_afresh_though_it_keeps_the_last_scene(procedural_model):
     """FitProblem keeps the last posed instance's ray-casting scene (a fit's metrics and checks
-    cast at the same one): another instance must get its own, the same one the kept scene."""
-    from dataclasses import replace as moved
+    cast rays at the same instance): another instance must get a scene of its own, and the
+    same instance again the kept one."""
+    from dataclasses import replace
 
     from pointface.fitting.problem import FitProblem
     from pointface.render import DepthRenderer
 
     face, start, _ = _located(procedural_model, 21)
     problem = FitProblem(face, procedural_model, FitOptions(components=5), 100.0)
-    other = moved(start, translation_mm=tuple(np.add(start.translation_mm, (0.0, 0.0, 5.0))))
+    other = replace(start, translation_mm=tuple(np.add(start.translation_mm, (0.0, 0.0, 5.0))))
     alpha = np.full(5, 0.5)
 
     def fresh(pose, coefficients):

@@ -66,6 +66,9 @@ def test_the_surface_takes_the_whole_meshs_normals_from_the_triangles_around_it(
     assert np.array_equal(layout.normals(shape[layout.around])[layout.at], whole)
     assert np.array_equal(layout.mean_normals, vertex_normals(default_model.mean,
                                                               default_model.triangles)[layout.vertices])
+    # and the instance on those vertices alone is the whole instance's there
+    alpha, beta = np.linspace(-2, 2, default_model.n_components), None
+    assert np.array_equal(default_model.instance(alpha, beta, vertices=layout.around), shape[layout.around])
 
 
 def test_the_population_of_surfaces_has_no_rigid_part(default_model):

@@ -36,3 +36,24 @@ def test_same_seed_same_scan(procedural_model):
     a, _ = synthesize(procedural_model, rng=np.random.default_rng(5))
     b, _ = synthesize(procedural_model, rng=np.random.default_rng(5))
     np.testing.assert_array_equal(a, b)
+
+
+def test_vertex_normals_are_the_area_weighted_sums_of_the_triangles_cross_products(procedural_model):
+    """VertexNormals writes the cross product out (it runs every Gauss-Newton iteration): the
+    same numbers as np.cross summed per vertex, to the bit; a flat patch faces along its axis."""
+    from scipy.sparse import coo_matrix
+
+    from pointface.mesh import VertexNormals
+
+    rng = np.random.default_rng(5)
+    x = procedural_model.mean + rng.normal(0.0, 0.5, procedural_model.mean.shape)
+    tri = procedural_model.triangles
+    corners = x[tri]
+    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    summed = coo_matrix((np.ones(3 * len(tri)), (tri.T.ravel(), np.tile(np.arange(len(tri)), 3))),
+                        shape=(len(x), len(tri))).tocsr() @ cross
+    expected = summed / np.maximum(np.linalg.norm(summed, axis=1, keepdims=True), 1e-12)
+    assert np.array_equal(VertexNormals(tri, len(x))(x), expected)
+    flat = np.array([[0.0, 0.0, 5.0], [1.0, 0.0, 5.0], [0.0, 1.0, 5.0], [1.0, 1.0, 5.0]])
+    n = VertexNormals(np.array([[0, 1, 2], [1, 3, 2]]), 4)(flat)
+    np.testing.assert_allclose(n, np.tile([0.0, 0.0, 1.0], (4, 1)))

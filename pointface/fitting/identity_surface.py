@@ -70,7 +70,8 @@ class SurfaceLayout:
     mean_normals: np.ndarray  # (m, 3) its unit normals
     around: np.ndarray        # (a,) the vertices of every triangle that touches one of them
     at: np.ndarray            # (m,) where each of `vertices` is in `around`
-    normals: VertexNormals    # of those triangles, on `around` (a fitted instance's normals there)
+    normals: VertexNormals    # of those triangles, on `around`: the whole mesh's normals at `at`
+                              # (the rim of `around` misses some of its triangles)
     without_rigid: np.ndarray  # (n_cells, n_cells) projection off the heights a rigid motion makes
     space: np.ndarray          # (n_cells, n_cells - 6) orthonormal basis of what it leaves
 

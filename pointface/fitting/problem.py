@@ -22,7 +22,8 @@ from .surface import ScanSurface
 
 
 class FitProblem:
-    """Scan pixels, the model's fixed crop (thesis 4.6) and the renderer, built once per fit."""
+    """Scan pixels and the renderer, built once per fit, and the model's fixed crop (thesis 4.6),
+    built once per model and size (`_crop_layout`)."""
 
     def __init__(self, scan: DepthMap, model: MorphableModel, options: FitOptions, range_mm: float):
         self.scan = scan
@@ -88,9 +89,11 @@ class FitProblem:
         metrics and its checks cast rays at the same instance, and building the scene is most
         of a cast (5 ms of a 5.5 ms cast on ICT's crop)."""
         x = self.posed(pose, alpha, expression)
-        if self._last_scene is None or not np.array_equal(self._last_scene[0], x):
-            self._last_scene = (x, mesh_scene(x, self.triangles))
-        return self._last_scene
+        last = self._last_scene
+        if last is None or not np.array_equal(last[0], x):
+            x.setflags(write=False)  # the key of the kept scene: nobody may move it
+            last = self._last_scene = (x, mesh_scene(x, self.triangles))
+        return last
 
     def render(self, pose: Pose, alpha, expression=None) -> np.ndarray:
         """Model depth (NaN = no hit) at each valid scan pixel."""
@@ -130,7 +133,7 @@ class FitProblem:
         return m["mean_abs_mm"] + self.options.landmark_weight * m.get("landmark_error_mm", 0.0)
 
 
-@lru_cache(maxsize=8)
+@lru_cache(maxsize=4)
 def _crop_layout(model: MorphableModel, components: int, n_expressions: int) -> tuple:
     """What a fit needs of the model's fixed crop (thesis 4.6), built once per model and size
     (models are compared by identity, as in identity_surface.surface_layout): the crop's vertex

@@ -69,13 +69,14 @@ class ScanSurface:
         # Flat pixel indices: one gather per corner and array (Gauss-Newton looks up every
         # iteration; 2-D fancy indexing took twice as long).
         corner = v0 * w + u0
-        usable, depths, normals = usable.ravel(), self.depth.ravel(), self.normals.reshape(-1, 3)
+        usable_px, depth_px = usable.ravel(), self.depth.ravel()
+        normal_px = self.normals.reshape(-1, 3)
         for step, wt in ((0, (1 - fu) * (1 - fv)), (1, fu * (1 - fv)),
                          (w, (1 - fu) * fv), (w + 1, fu * fv)):
             at = corner + step
-            ok &= usable[at]
-            depth += wt[:, 0] * depths[at]
-            normal += wt * normals[at]
+            ok &= usable_px[at]
+            depth += wt[:, 0] * depth_px[at]
+            normal += wt * normal_px[at]
         normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
         points = x / z[:, None] * depth[:, None]
         return ok, points, normal
