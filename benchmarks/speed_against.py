@@ -81,6 +81,9 @@ def main():
                               check=True, capture_output=True, text=True).stdout.strip()
     head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
                           check=True, capture_output=True, text=True).stdout.strip()
+    if subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "pointface"],
+                      check=True, capture_output=True, text=True).stdout.strip():
+        head += " with uncommitted changes"
     with tempfile.TemporaryDirectory() as tmp:
         import_revision(revision, Path(tmp))
         versions = {revision: fitter(BASE_PACKAGE), "this checkout": fitter("pointface")}
