@@ -343,15 +343,22 @@ def _surroundings(d: np.ndarray, mask: np.ndarray, sigma_px: float,
     return total / np.maximum(weight, 1e-9), weight / (f * f), nearest
 
 
-def nose_near(face: DepthMap, point_mm: np.ndarray, radius_mm: float = 15.0,
-              axis=None) -> tuple[float, tuple[int, int]] | None:
-    """The most prominent nose-tip candidate of the face region within radius_mm of a
-    camera-frame point (prominence along `axis`, see `nose_candidates`): (prominence mm, (u, v)
-    in original-scan pixels), or None."""
+def face_nose_candidates(face: DepthMap, axis=None) -> list[tuple[float, int, int]]:
+    """The face region's nose-tip candidates that `nose_near` chooses from (prominence along
+    `axis`): a fit asks twice, for its nose cue and for its nose check, so it can keep them."""
     labels, _ = segments(face)
-    best = None
     # Without the frame-edge rule: a turned face's nose lies on its region's edge.
-    for prominence, u, v in nose_candidates(face, labels, 5, axis, frame_edges=False):
+    return nose_candidates(face, labels, 5, axis, frame_edges=False)
+
+
+def nose_near(face: DepthMap, point_mm: np.ndarray, radius_mm: float = 15.0,
+              axis=None, candidates=None) -> tuple[float, tuple[int, int]] | None:
+    """The most prominent nose-tip candidate of the face region within radius_mm of a
+    camera-frame point (prominence along `axis`, see `nose_candidates`; or among `candidates`,
+    `face_nose_candidates` of this face and axis): (prominence mm, (u, v) in original-scan
+    pixels), or None."""
+    best = None
+    for prominence, u, v in face_nose_candidates(face, axis) if candidates is None else candidates:
         q = backproject(face.intrinsics, np.array([u]), np.array([v]),
                         np.array([face.depth_mm[v, u]]))[0]
         if np.linalg.norm(q - point_mm) <= radius_mm and (best is None or prominence > best[0]):
@@ -360,10 +367,11 @@ def nose_near(face: DepthMap, point_mm: np.ndarray, radius_mm: float = 15.0,
 
 
 def nose_prominence(face: DepthMap, point_mm: np.ndarray, radius_mm: float = 15.0,
-                    axis=None) -> float:
+                    axis=None, candidates=None) -> float:
     """The prominence (mm, along `axis`) of the face region's nose nearest a camera-frame point
-    (0 if none within radius_mm): is there a nose where a fit put one?"""
-    near = nose_near(face, point_mm, radius_mm, axis)
+    (0 if none within radius_mm): is there a nose where a fit put one? (`candidates`: see
+    `nose_near`.)"""
+    near = nose_near(face, point_mm, radius_mm, axis, candidates)
     return 0.0 if near is None else near[0]
 
 

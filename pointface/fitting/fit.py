@@ -8,7 +8,7 @@ import numpy as np
 
 from ..depth import DepthMap
 from ..errors import InputError
-from ..localise import LocaliseOptions, localise, nose_near
+from ..localise import LocaliseOptions, face_nose_candidates, localise, nose_near
 from ..models import MorphableModel
 from ..models.base import NOSE_ANCHOR
 from ..pose import Pose
@@ -107,16 +107,19 @@ def _fit_faces(found, model, options, range_mm, progress, common, start, located
                  "face_region_px": [*map(int, face.offset), face.shape[1], face.shape[0]]}
         # The scan's nose next to the aligned mean face's as a soft reference point: without
         # it a 20-component face slides 10-20 mm along a real face on about 1 frame in 7.
-        cue = None
+        cue, candidates = None, None
         anchor = NOSE_ANCHOR if NOSE_ANCHOR in model.landmarks else "nose_tip"
         if options.landmarks_px is None and anchor in model.landmarks:
-            near = nose_near(face, hypothesis.pose.apply(model.mean[[model.nose_anchor]])[0])
+            candidates = face_nose_candidates(face)  # the nose check asks for them again
+            near = nose_near(face, hypothesis.pose.apply(model.mean[[model.nose_anchor]])[0],
+                             candidates=candidates)
             cue = near[1] if near is not None else None
         cued = cue is not None
         attempt = (replace(options, landmarks_px={anchor: cue},
                            landmark_weight=NOSE_CUE_WEIGHT) if cued else options)
         result = _fit_face(face, model, attempt, hypothesis.pose, range_mm, progress,
-                           {**common, "localisation": where}, start, located_s, nose_cue=cued)
+                           {**common, "localisation": where}, start, located_s, nose_cue=cued,
+                           nose_candidates=candidates)
         attempts.append((result, face))
         if result.ok:
             break
@@ -124,10 +127,11 @@ def _fit_faces(found, model, options, range_mm, progress, common, start, located
 
 
 def _fit_face(face, model, options, pose_start, range_mm, progress, common, start, located_s,
-              nose_cue=False):
+              nose_cue=False, nose_candidates=None):
     """ICP from the hypothesis, then the method, then the checks: one FitResult. With nose_cue
     the only reference point is the scan's nose candidate: its distance goes to the checks,
-    not to the metrics (which report the user's reference points)."""
+    not to the metrics (which report the user's reference points). nose_candidates: the face
+    region's `face_nose_candidates`, if found already."""
     if range_mm is None:
         valid = face.depth_mm[face.valid]
         range_mm = float(max(valid.max() - valid.min(), 1.0))
@@ -155,7 +159,8 @@ def _fit_face(face, model, options, pose_start, range_mm, progress, common, star
                          convergence=convergence, status=STATUS_IMPLAUSIBLE,
                          reasons=("the fit produced NaN or infinite values",), **common)
     metrics = problem.metrics(pose, alpha, beta)
-    status, reasons, checks = assess(problem, pose, alpha, beta, icp_info["icp_fitness"], metrics)
+    status, reasons, checks = assess(problem, pose, alpha, beta, icp_info["icp_fitness"], metrics,
+                                     nose_candidates=nose_candidates)
     surface, surface_version = (), 0
     if status == STATUS_OK:  # what recognition compares (identity_surface.py); only of a face
         from .identity_surface import SURFACE_VERSION, identity_surface

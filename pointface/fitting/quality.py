@@ -99,9 +99,10 @@ def _smooth_surface_rms(points: np.ndarray) -> float:
 
 
 def assess(problem, pose: Pose, alpha, beta, icp_fitness: float, metrics: dict,
-           limits: QualityLimits = QualityLimits()) -> tuple[str, tuple, dict]:
+           limits: QualityLimits = QualityLimits(), nose_candidates=None) -> tuple[str, tuple, dict]:
     """(status, reasons, checks) of a fitted pose and shape (finite: the caller checks) on its
-    problem's scan, with the metrics `problem.metrics` gave for them."""
+    problem's scan, with the metrics `problem.metrics` gave for them (and the scan's
+    `localise.face_nose_candidates` in depth, if found already)."""
     r, points, n_visible = _inner_face_residuals(problem, pose, alpha, beta)
     # Residual limits grow with the sensor's noise beyond REFERENCE_DEPTH_MM (at 1.5 m a Kinect
     # v1 is ~2.3x as noisy as at 0.9 m: a good fit there has residuals a near one would not).
@@ -172,7 +173,8 @@ def assess(problem, pose: Pose, alpha, beta, icp_fitness: float, metrics: dict,
     # better of the two, two real fits 80-140 mm off passed (kinect2-faces, yaw 27-34 deg).
     turned = abs(ry) >= PROFILE_YAW_DEG
     checks["nose_prominence_mm"] = nose_prominence(problem.scan, nose,
-                                                   axis=pose.rotation[:, 2] if turned else None)
+                                                   axis=pose.rotation[:, 2] if turned else None,
+                                                   candidates=None if turned else nose_candidates)
     if checks["nose_prominence_mm"] < limits.min_nose_prominence_mm:
         reasons.append(f"no nose in the scan where the fit put one (prominence "
                        f"{checks['nose_prominence_mm']:.0f} mm within 15 mm, a nose >= "
