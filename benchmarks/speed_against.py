@@ -34,7 +34,7 @@ import pandas as pd  # noqa: E402
 from common import ROOT, SHARED, machine, markdown_table, write_section  # noqa: E402
 from hard_sim import ICT, frame  # noqa: E402
 
-from pointface.camera import load_intrinsics_json  # noqa: E402
+from pointface.camera import load_intrinsics_json, sidecar_path  # noqa: E402
 from pointface.dataset import person_frames  # noqa: E402
 from pointface.depth import load_depth  # noqa: E402
 
@@ -90,7 +90,7 @@ def main():
         ict = versions["this checkout"][2]
         # Even seeds: Kinect v1 (640x480) frames of benchmarks/hard_sim.py.
         hard = [frame(ict, 5000 + 2 * i)[0] for i in range(args.frames)]
-        crops = [load_depth(path, load_intrinsics_json(path.with_name(path.stem + ".intrinsics.json")))
+        crops = [load_depth(path, load_intrinsics_json(sidecar_path(path)))
                  for _, path in person_frames(SHARED / "data" / "kinect2-faces")[::12][:args.crops]]
         for version in versions.values():  # warm-up: imports, caches
             timed(version, hard[0], "hard")
