@@ -96,14 +96,35 @@ def test_real_kinect2_frame_is_fitted_near_its_labelled_nose(packaged_model, fra
     label = json.loads(path.with_name(path.stem + ".landmarks.json").read_text())["nose_tip"]
     result = fit(depth, model, FitOptions(components=20))
     assert result.ok, result.reasons
+    assert _nose_error_mm(model, result, depth, label) < 10.0
+
+
+def _nose_error_mm(model, result, depth, label) -> float:
+    """The fitted nose tip's distance (mm) from the labelled pixel back-projected with the median
+    depth of its 3x3 neighbourhood."""
+    from pointface.camera import backproject
+
     nose = result.pose.apply(model.instance(result.shape_coefficients)[[model.nose_tip]])[0]
     u, v = int(label[0]), int(label[1])
     window = depth.depth_mm[v - 1:v + 2, u - 1:u + 2]
-    from pointface.camera import backproject
-
-    target = backproject(k, np.array([label[0]]), np.array([label[1]]),
+    target = backproject(depth.intrinsics, np.array([label[0]]), np.array([label[1]]),
                          np.array([np.median(window[window > 0])]))[0]
-    assert np.linalg.norm(nose - target) < 10.0
+    return float(np.linalg.norm(nose - target))
+
+
+def test_residual_limit_refuses_a_face_92_mm_off_on_a_real_frame(ict_model):
+    """person06/06 (../shared) with the full ICT model: the best hypothesis's fit fails the nose
+    check, and a later one fits a face 92 mm off at a robust residual of 2.8 mm. The 2.5 mm
+    limit refuses it; 3.0 mm (tried in sessions 6 and 13) reported it as a face."""
+    from conftest import SHARED
+
+    path = SHARED / "data" / "kinect2-faces" / "person06" / "06.png"
+    if not path.exists():
+        pytest.skip("../shared/data/kinect2-faces is absent")
+    depth = load_depth(path, load_intrinsics_json(path.with_name(path.stem + ".intrinsics.json")))
+    label = json.loads(path.with_name(path.stem + ".landmarks.json").read_text())["nose_tip"]
+    result = fit(depth, ict_model, FitOptions(components=20))
+    assert not result.ok or _nose_error_mm(ict_model, result, depth, label) < 20.0
 
 
 def test_real_kinect1_person_frame_is_not_fitted_on_the_shoulder(packaged_model):
