@@ -90,13 +90,16 @@ def test_real_kinect2_frame_is_fitted_near_its_labelled_nose(packaged_model, fra
     """Real Kinect v2 crops (data/kinect2-faces) with hand-labelled noses: the default model
     fits them (status ok, as `make demo` needs) with the nose within 10 mm of the label."""
     model = packaged_model
-    path = DATA / "kinect2-faces" / frame
-    k = load_intrinsics_json(path.with_name(path.stem + ".intrinsics.json"))
-    depth = load_depth(path, k)
-    label = json.loads(path.with_name(path.stem + ".landmarks.json").read_text())["nose_tip"]
+    depth, label = _labelled_frame(DATA / "kinect2-faces" / frame)
     result = fit(depth, model, FitOptions(components=20))
     assert result.ok, result.reasons
     assert _nose_error_mm(model, result, depth, label) < 10.0
+
+
+def _labelled_frame(path):
+    """A Kinect v2 crop with its sidecar intrinsics, and its hand-labelled nose pixel (u, v)."""
+    depth = load_depth(path, load_intrinsics_json(path.with_name(path.stem + ".intrinsics.json")))
+    return depth, json.loads(path.with_name(path.stem + ".landmarks.json").read_text())["nose_tip"]
 
 
 def _nose_error_mm(model, result, depth, label) -> float:
@@ -121,8 +124,7 @@ def test_residual_limit_refuses_a_face_92_mm_off_on_a_real_frame(ict_model):
     path = SHARED / "data" / "kinect2-faces" / "person06" / "06.png"
     if not path.exists():
         pytest.skip("../shared/data/kinect2-faces is absent")
-    depth = load_depth(path, load_intrinsics_json(path.with_name(path.stem + ".intrinsics.json")))
-    label = json.loads(path.with_name(path.stem + ".landmarks.json").read_text())["nose_tip"]
+    depth, label = _labelled_frame(path)
     result = fit(depth, ict_model, FitOptions(components=20))
     assert not result.ok or _nose_error_mm(ict_model, result, depth, label) < 20.0
 
