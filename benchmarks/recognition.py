@@ -27,9 +27,10 @@ import pandas as pd  # noqa: E402
 from common import ROOT, SHARED, machine, markdown_table, write_section  # noqa: E402
 
 from pointface.dataset import fit_dataset, person_frames, read_fit_table, write_fit_table  # noqa: E402
-from pointface.evaluation import fit_people, open_set_protocol  # noqa: E402
+from pointface.evaluation import enrolment_mask, fit_people, open_set_protocol  # noqa: E402
 from pointface.fitting import FitOptions, FitResult  # noqa: E402
 from pointface.fitting.identity_surface import SURFACE_VERSION  # noqa: E402
+from pointface.fitting.quality import QualityLimits  # noqa: E402
 from pointface.models import load_model  # noqa: E402
 from pointface.pose import Pose  # noqa: E402
 from pointface.recognition import CLASSIFIERS, Gallery  # noqa: E402
@@ -97,8 +98,7 @@ def fused(fits, lengths=(1, 3, 6), enrolled=5):
     fits = fits.reset_index(drop=True)
     ok = (fits.status == "ok").to_numpy()
     X, w = coefficient_matrix(fits, "s"), fits.quality.to_numpy(float)
-    rank = fits[ok].groupby("person").cumcount().reindex(fits.index).to_numpy()
-    enrol = ok & (rank < enrolled)
+    enrol = enrolment_mask(fits, enrolled)
     index = fits.groupby("person").cumcount().to_numpy()
     rows = []
     covariance, space = population("surface", X.shape[1], DEFAULT)
@@ -189,11 +189,15 @@ def main():
 
         recognition_figure(scores, "whitened", ROOT / "benchmarks" / "recognition.png")
         ok = fits.status == "ok"
+        noisy = int((ok & (fits.enrollable == 0)).sum())
         single = one_person_enrolled(fits)
         coefficients, _ = open_set_protocol(fits, identity="coefficients")
         pitch_table, near_share, near_frr = by_pitch(scores)
         lines += [f"### Real people: `kinect2-faces`, 6 people x 54 Kinect v2 frames ({int(ok.sum())} "
                   f"fitted, {int((~ok).sum())} refused and never enrolled or identified)", "",
+                  f"{noisy} of the fitted frames are too noisy to enrol (`enrol` refuses them: "
+                  f"robust residual above {QualityLimits().max_robust_residual_mm:g} mm at 0.9 m, "
+                  f"`fitting/quality.py`); they are probed only.", "",
                   "Identity surface (the default; `fitting/identity_surface.py`):", "",
                   markdown_table(shown(summary)), "",
                   "The same fits compared by their 20 shape coefficients (the thesis's identity; "

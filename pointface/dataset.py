@@ -51,11 +51,14 @@ def quality_weight(result) -> float:
 
 def fit_row(result, *, person: str | None = None, error: str | None = None, scan: str = "") -> dict:
     """One table row for a FitResult (or for a scan that could not be read: `error`)."""
+    from .fitting.quality import enrollable
+
     row = {"scan": scan or (result.scan if result is not None else ""), "person": person}
     if result is None:
-        return {**row, "status": "error", "reasons": error or "", "quality": 0.0}
+        return {**row, "status": "error", "reasons": error or "", "quality": 0.0, "enrollable": 0.0}
     row.update({"status": result.status, "reasons": "; ".join(result.reasons),
-                "quality": quality_weight(result), "method": result.method,
+                "quality": quality_weight(result), "enrollable": float(enrollable(result)),
+                "method": result.method,
                 "model_fingerprint": result.model_fingerprint,
                 "camera_source": result.camera.get("source", "")})
     if result.ok:

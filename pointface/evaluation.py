@@ -95,6 +95,18 @@ def other_models(fits, model) -> set:
     return set(fits.model_fingerprint[fits.status == "ok"].astype(str)) - {model.fingerprint}
 
 
+def enrolment_mask(fits, enrolled: int) -> np.ndarray:
+    """Which rows of a fit table (frames in order, index 0..n-1) the protocol enrols: each
+    person's first `enrolled` fits that are ok and clean enough to enrol (the column
+    "enrollable", as `enrol` refuses the others: quality.enrolment_refusal; a table written
+    before the column existed holds only such fits)."""
+    clean = (fits.status == "ok").to_numpy()
+    if "enrollable" in fits:
+        clean = clean & (fits["enrollable"].to_numpy(float) > 0)
+    rank = fits[clean].groupby("person").cumcount().reindex(fits.index).to_numpy()
+    return clean & (rank < enrolled)
+
+
 def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: float = 0.05,
                       quality_weights: bool = True, identity: str = "surface", model=None):
     """The thesis's protocol with every person in turn as the stranger.
@@ -102,11 +114,12 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
     `fits` is a fit table (dataset.py: person, status, quality, and s1..sC or a1..aN in frame
     order); `identity` says which of them is compared (recognition/identity.py); `model`, the
     fitted model, gives the gate its population covariance for "surface" (default: the
-    packaged default model, checked against the table's fingerprints). For each
-    fold one person is held out; the first `enrolled` well-fitted frames of every other person are
-    enrolled, their remaining frames are probes, and all the held-out person's frames are
-    strangers who should be rejected. Frames whose fit failed are never enrolled; as probes they
-    count as answered "no face" (neither right nor wrong, reported apart).
+    packaged default model, checked against the table's fingerprints). For each fold one
+    person is held out; the first `enrolled` well-fitted frames of every other person (ok and
+    clean enough to enrol: the column "enrollable") are enrolled, their remaining frames are
+    probes, and all the held-out person's frames are strangers who should be rejected. Frames
+    whose fit failed are never enrolled; as probes they count as answered "no face" (neither
+    right nor wrong, reported apart).
 
     Returns (summary, scores): per classifier, over all folds, the rank-1 rate of the known
     probes, the share of them falsely rejected by the calibrated gate, the share of strangers
@@ -158,8 +171,7 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
         covariance, space = population(identity, X.shape[1], model)
     except ValueError as exc:
         raise InputError(str(exc)) from None
-    ok_rank = fits[ok].groupby("person").cumcount().reindex(fits.index)  # frames are in order
-    enrol_mask = ok & (ok_rank.to_numpy() < enrolled)
+    enrol_mask = enrolment_mask(fits, enrolled)
     people = sorted(fits.person.unique())
     # how far each probe is pitched beyond its best match's enrolled frames (workflow.py)
     pitch = fits["rotation_x_deg"].to_numpy(float) if "rotation_x_deg" in fits else np.full(len(fits), np.nan)

@@ -1,17 +1,16 @@
 """Finding the face: synthetic frames with traps, real Kinect v2 crops near their labels, the
 real PCL Kinect v1 frame (person with torso), and frames without a face."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import SHARED
 
 from pointface.camera import KINECT_V1, load_intrinsics_json, project
 from pointface.depth import DepthMap, check_depth_map, load_depth
 from pointface.fitting import FitOptions, fit
 from pointface.localise import clean, localise, segments
-
-
-from pathlib import Path
 
 DATA = Path(__file__).resolve().parents[1] / "data"   # real frames shipped with the project
 PCL = DATA / "pcl-person-kinect1" / "person_depth_mm.png"
@@ -97,7 +96,10 @@ def test_real_kinect2_frame_is_fitted_near_its_labelled_nose(packaged_model, fra
 
 
 def _labelled_frame(path):
-    """A Kinect v2 crop with its sidecar intrinsics, and its hand-labelled nose pixel (u, v)."""
+    """A Kinect v2 crop (skipped when absent: ../shared may be) with its sidecar intrinsics, and
+    its hand-labelled nose pixel (u, v)."""
+    if not path.exists():
+        pytest.skip(f"{path} is absent")
     depth = load_depth(path, load_intrinsics_json(path.with_name(path.stem + ".intrinsics.json")))
     return depth, json.loads(path.with_name(path.stem + ".landmarks.json").read_text())["nose_tip"]
 
@@ -115,16 +117,25 @@ def _nose_error_mm(model, result, depth, label) -> float:
     return float(np.linalg.norm(nose - target))
 
 
-def test_residual_limit_refuses_a_face_92_mm_off_on_a_real_frame(ict_model):
-    """person06/06 (../shared) with the full ICT model: the best hypothesis's fit fails the nose
-    check, and a later one fits a face 92 mm off at a robust residual of 2.8 mm. The 2.5 mm
-    limit refuses it; 3.0 mm (tried in sessions 6 and 13) reported it as a face."""
-    from conftest import SHARED
+def test_noisy_real_frame_passes_on_its_best_hypothesis(packaged_model):
+    """person03/41 (Kinect v2): a good fit (3 mm from the labelled nose) whose robust residual,
+    2.9 mm, is beyond the fallbacks' 2.5 mm limit; it started from the localiser's best frontal
+    hypothesis, which is allowed 3.0 mm (quality.QualityLimits)."""
+    from pointface.fitting.quality import QualityLimits
 
-    path = SHARED / "data" / "kinect2-faces" / "person06" / "06.png"
-    if not path.exists():
-        pytest.skip("../shared/data/kinect2-faces is absent")
-    depth, label = _labelled_frame(path)
+    depth, label = _labelled_frame(SHARED / "data" / "kinect2-faces" / "person03" / "41.png")
+    result = fit(depth, packaged_model, FitOptions(components=20))
+    assert result.ok, result.reasons
+    assert result.checks["robust_residual_mm"] > QualityLimits().max_robust_residual_mm
+    assert _nose_error_mm(packaged_model, result, depth, label) < 10.0
+
+
+def test_fallback_hypotheses_keep_the_tighter_residual_limit(ict_model):
+    """person06/06 with the full ICT model: the best hypothesis's fit fails the nose check, and a
+    later one fits a face 92 mm off at a robust residual of 2.8 mm, within the first choice's
+    3.0 mm (sessions 6 and 13 tried 3.0 mm for every fit and saw it pass). Judged as the
+    fallback it is, it must not be reported as a face."""
+    depth, label = _labelled_frame(SHARED / "data" / "kinect2-faces" / "person06" / "06.png")
     result = fit(depth, ict_model, FitOptions(components=20))
     assert not result.ok or _nose_error_mm(ict_model, result, depth, label) < 20.0
 

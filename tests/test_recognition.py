@@ -132,10 +132,11 @@ def test_fused_frames_of_a_stranger_are_rejected_as_often_as_single_frames():
     assert np.mean(genuine) >= 0.9
 
 
-def _result(coefficients, fingerprint="abc", status="ok"):
+def _result(coefficients, fingerprint="abc", status="ok", residual_mm=1.0, noise_factor=1.0):
     return FitResult(tuple(map(float, coefficients)), (), Pose(), {"relative_error_percent": 1.0}, {},
                      "gauss-newton", "m", "default", fingerprint, {"fit_s": 0.1}, status=status,
-                     checks={"inlier_share": 0.9, "robust_residual_mm": 1.0})
+                     checks={"inlier_share": 0.9, "robust_residual_mm": residual_mm,
+                             "noise_factor": noise_factor})
 
 
 SETTINGS = {"model_path": "default", "model_fingerprint": "abc", "method": "gauss-newton",
@@ -170,6 +171,19 @@ def test_gallery_transactions_duplicates_and_settings_checks(tmp_path):
         g.remove("alice")
 
 
+def test_an_ok_fit_too_noisy_to_enrol_is_refused_and_the_limit_grows_with_range(tmp_path):
+    """A first choice may pass at up to 3.0 mm (quality.py) and be identified; enrolment takes
+    2.5 mm, times the noise factor of the fit's range."""
+    g = Gallery(tmp_path / "g.sqlite")
+    noisy = _result([1, 2, 3], residual_mm=2.8)
+    with pytest.raises(GalleryError, match=r"b.png: not enrolled: the fit is ok but too noisy to enrol "
+                                           r"\(robust residual 2.8 mm, enrolment takes at most 2.5 mm"):
+        g.enrol("alice", [("a.png", "h1", _result([1, 2, 3])), ("b.png", "h2", noisy)], SETTINGS)
+    assert not g.people()  # all or nothing
+    far = _result([1, 2, 3], residual_mm=2.8, noise_factor=1.2)  # limit 3.0 mm there
+    assert g.enrol("alice", [("a.png", "h1", far)], SETTINGS) == (1, [])
+
+
 def test_interrupted_enrolment_leaves_gallery_unchanged(tmp_path):
     g = Gallery(tmp_path / "g.sqlite")
     g.enrol("alice", [("a.png", "h1", _result([1, 2, 3]))], SETTINGS)
@@ -179,6 +193,7 @@ def test_interrupted_enrolment_leaves_gallery_unchanged(tmp_path):
         status = "ok"
         model_fingerprint = "abc"
         shape_coefficients = (1.0, 2.0, 3.0)
+        checks = {"robust_residual_mm": 1.0}
         pose = property(lambda self: (_ for _ in ()).throw(RuntimeError("interrupted")))
 
     with pytest.raises(RuntimeError):
@@ -336,6 +351,12 @@ def test_protocol_on_separable_people():
     # every well-fitted frame of the stranger is probed, the enrolled ones of the others are not
     assert summary.stranger_probes["whitened"] == 49
     assert summary.known_probes["whitened"] == (40 - 20) + 4 * (39 - 20)
+    # a fit ok but too noisy to enrol is probed and the next clean frame enrolled in its place
+    fits["enrollable"] = 1.0
+    fits.loc[0, "enrollable"] = 0.0
+    _, scores = open_set_protocol(fits, classifiers=["whitened"], identity="coefficients")
+    known = scores[scores.enrolled]
+    assert known.scan.eq("p0/0").sum() == 4 and not known.scan.eq("p0/6").any()
 
 
 def test_enrol_identify_cli_end_to_end(tmp_path):
@@ -526,3 +547,24 @@ def test_identify_notes_a_real_probe_pitched_far_beyond_the_enrolled_frames(tmp_
     assert len(answers[far]["notes"]) == 1 and "enrol frames at this pose" in answers[far]["notes"][0]
     lines = out.output.splitlines()
     assert lines[lines.index(next(x for x in lines if x.startswith(far))) + 1].startswith("  note: the head is pitched")
+
+
+def test_a_noisy_real_frame_is_refused_for_enrolment_but_identified(tmp_path):
+    """person05/00 (Kinect v2, mouth wide open) fits ok at a robust residual of 2.75 mm (the
+    localiser's first choice is allowed 3.0 mm); `enrol` refuses it, naming why (enrolled, it
+    cost real recognition 3.5 points of rank-1 in session 13), and `identify` answers it."""
+    from conftest import SHARED
+
+    from pointface.recognition.workflow import enrol_files, identify_files
+
+    faces = SHARED / "data" / "kinect2-faces"
+    if not faces.exists():
+        pytest.skip("../shared/data/kinect2-faces is absent")
+    g = Gallery(tmp_path / "g.sqlite")
+    report = enrol_files(g, "person05", [faces / "person05" / f"{f:02d}.png" for f in (0, 1, 2)])
+    noisy = str(faces / "person05" / "00.png")
+    assert report.added == 2 and [p for p, _ in report.refused] == [noisy]
+    assert "too noisy to enrol" in report.refused[0][1]
+    enrol_files(g, "person04", [faces / "person04" / f"{f:02d}.png" for f in (0, 1, 2)])
+    answer, = identify_files(g, [noisy])
+    assert answer.status == "ok" and answer.match.best == "person05"

@@ -73,7 +73,8 @@ def fit_scan(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOp
         common = dict(method=options.method, model_name=model.name, model_path=model.source,
                       model_fingerprint=model.fingerprint, scan=depth.source,
                       camera=depth.intrinsics.to_dict(), localisation=found.to_dict())
-        fitted = _fit_faces(found, model, options, range_mm, progress, common, start, located_s)
+        fitted = _fit_faces(found, model, options, range_mm, progress, common, start, located_s,
+                            fallback=profiles)
         if profiles:
             # A second chance only: when it fails too, the frontal pass's verdict stands. A face
             # it finds turned less than PROFILE_YAW_DEG was the frontal pass's to find, which
@@ -95,10 +96,13 @@ def fit_scan(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOp
     return result, face
 
 
-def _fit_faces(found, model, options, range_mm, progress, common, start, located_s) -> list:
+def _fit_faces(found, model, options, range_mm, progress, common, start, located_s,
+               fallback=False) -> list:
     """Fit the verified faces of one localisation in turn, best first, until one is ok: a hand
     or a chair back can outscore a face in the quick alignment, the full fit's checks cannot be
-    fooled as easily. Returns [(FitResult, face region)]."""
+    fooled as easily. Every face but the first, and all of a `fallback` localisation's (the
+    profile pass), is judged as a fallback (`assess`'s first_choice). Returns [(FitResult, face
+    region)]."""
     attempts = []
     for i, (hypothesis, face) in enumerate(found.faces):
         if hypothesis.score < found.faces[0][0].score - RETRY_SCORE_MARGIN:
@@ -119,7 +123,7 @@ def _fit_faces(found, model, options, range_mm, progress, common, start, located
                            landmark_weight=NOSE_CUE_WEIGHT) if cued else options)
         result = _fit_face(face, model, attempt, hypothesis.pose, range_mm, progress,
                            {**common, "localisation": where}, start, located_s, nose_cue=cued,
-                           nose_candidates=candidates)
+                           nose_candidates=candidates, first_choice=i == 0 and not fallback)
         attempts.append((result, face))
         if result.ok:
             break
@@ -127,7 +131,7 @@ def _fit_faces(found, model, options, range_mm, progress, common, start, located
 
 
 def _fit_face(face, model, options, pose_start, range_mm, progress, common, start, located_s,
-              nose_cue=False, nose_candidates=None):
+              nose_cue=False, nose_candidates=None, first_choice=False):
     """ICP from the hypothesis, then the method, then the checks: one FitResult. With nose_cue
     the only reference point is the scan's nose candidate: its distance goes to the checks,
     not to the metrics (which report the user's reference points). nose_candidates: the face
@@ -160,7 +164,7 @@ def _fit_face(face, model, options, pose_start, range_mm, progress, common, star
                          reasons=("the fit produced NaN or infinite values",), **common)
     metrics = problem.metrics(pose, alpha, beta)
     status, reasons, checks = assess(problem, pose, alpha, beta, icp_info["icp_fitness"], metrics,
-                                     nose_candidates=nose_candidates)
+                                     nose_candidates=nose_candidates, first_choice=first_choice)
     surface, surface_version = (), 0
     if status == STATUS_OK:  # what recognition compares (identity_surface.py); only of a face
         from .identity_surface import SURFACE_VERSION, identity_surface

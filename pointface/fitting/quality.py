@@ -30,6 +30,9 @@ class QualityLimits:
         hidden by an occluder
     min_partner_share : of the visible inner-face vertices, those with scan depth under them
     max_robust_residual_mm : 1.4826 x the median absolute point-to-plane residual of the inliers
+    max_first_choice_residual_mm : the same limit for the localiser's best frontal hypothesis,
+        the first fit of a frame (`assess(first_choice=True)`); later hypotheses and the profile
+        pass are fallbacks on a frame whose best placement failed, and keep the tighter one
     max_face_to_smooth : the face's RMS residual over the smooth surface's (a quadric fitted to
         the same scan points); a face explains its nose, a quadric does not
     """
@@ -41,10 +44,15 @@ class QualityLimits:
     # pass every fit within 10 mm of the labelled nose and none beyond 20 mm (face/smooth alone
     # rejects the three). Session 6 tried 3.0 mm: three real fits 1-7 mm from the labelled
     # nose failed on 2.6-2.9 mm alone, but with the full ICT model a fit 92 mm off then passed
-    # at 2.83 mm (face/smooth 0.51): the limit stays.
+    # at 2.83 mm (face/smooth 0.51). Session 13 split the limit (below).
     min_inlier_share: float = 0.6
     min_partner_share: float = 0.3
     max_robust_residual_mm: float = 2.5
+    # Session 13: with today's other checks, 3.0 mm for every fit passed 3 more real fits
+    # within 10 mm of the labelled nose (2.6-2.9 mm: noisier frames and open mouths), and, with
+    # the full ICT model, again the fit 92 mm off above: a third hypothesis, tried after the best
+    # one had failed. So the first choice gets 3.0 mm and the fallbacks keep 2.5 mm.
+    max_first_choice_residual_mm: float = 3.0
     max_face_to_smooth: float = 0.55
     min_icp_fitness: float = 0.4
     min_coverage: float = 0.5
@@ -53,6 +61,27 @@ class QualityLimits:
     max_yaw_deg: float = 80.0
     min_nose_prominence_mm: float = 12.0
     max_abs_coefficient: float = 10.0  # real faces beyond a 20-identity ICT subset reach 6-9 (kinect2-faces)
+
+
+def enrolment_refusal(result, limits: QualityLimits = QualityLimits()) -> str | None:
+    """Why an ok fit is too noisy to enrol, or None. An enrolled frame stands for its person in
+    every later answer, so enrolment takes only fits within the fallbacks' residual limit
+    (`max_robust_residual_mm`, grown with the range): a first choice passed between that and
+    `max_first_choice_residual_mm` is identified, not enrolled. Session 13 measured why: one
+    open-mouthed real frame at 2.75 mm enrolled among its person's five cost rank-1 3.5 points
+    and DIR at 5 % FPIR 10 (BENCHMARKS.md)."""
+    residual = result.checks.get("robust_residual_mm")
+    limit = limits.max_robust_residual_mm * float(result.checks.get("noise_factor", 1.0))
+    if result.ok and residual is not None and residual > limit:
+        return (f"the fit is ok but too noisy to enrol (robust residual {residual:.1f} mm, "
+                f"enrolment takes at most {limit:.1f} mm at this range): enrol a calm, "
+                f"neutral frame; this one can be identified")
+    return None
+
+
+def enrollable(result) -> bool:
+    """An ok fit clean enough to enrol (`enrolment_refusal`)."""
+    return result.ok and enrolment_refusal(result) is None
 
 
 PROFILE_YAW_DEG = 40.0  # the nose check measures along the face's own axis from here on
@@ -99,17 +128,20 @@ def _smooth_surface_rms(points: np.ndarray) -> float:
 
 
 def assess(problem, pose: Pose, alpha, beta, icp_fitness: float, metrics: dict,
-           limits: QualityLimits = QualityLimits(), nose_candidates=None) -> tuple[str, tuple, dict]:
+           limits: QualityLimits = QualityLimits(), nose_candidates=None,
+           first_choice: bool = False) -> tuple[str, tuple, dict]:
     """(status, reasons, checks) of a fitted pose and shape (finite: the caller checks) on its
     problem's scan, with the metrics `problem.metrics` gave for them (and the scan's
-    `localise.face_nose_candidates` in depth, if found already)."""
+    `localise.face_nose_candidates` in depth, if found already). first_choice: the fit started
+    from the localiser's best frontal hypothesis (see `max_first_choice_residual_mm`)."""
     r, points, n_visible = _inner_face_residuals(problem, pose, alpha, beta)
     # Residual limits grow with the sensor's noise beyond REFERENCE_DEPTH_MM (at 1.5 m a Kinect
     # v1 is ~2.3x as noisy as at 0.9 m: a good fit there has residuals a near one would not).
     z_nose = float(pose.apply(problem.model.mean[[problem.model.nose_anchor]])[0, 2])
     factor = noise_factor(z_nose)
     inlier_mm = limits.inlier_mm * factor
-    max_residual_mm = limits.max_robust_residual_mm * factor
+    max_residual_mm = (limits.max_first_choice_residual_mm if first_choice
+                       else limits.max_robust_residual_mm) * factor
     inliers = np.abs(r) <= inlier_mm  # r: the vertices with a scan partner only
     # Scan points well in front of the face are occluders (hair, a hand, glasses): they neither
     # confirm nor refute it; nor do holes (a Kinect v1's projector shadow beside a turned face

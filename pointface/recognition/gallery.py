@@ -603,6 +603,11 @@ def _unfit_reason(result, settings) -> str | None:
     """Why a FitResult cannot join a gallery with `settings`, or None."""
     if not result.ok:
         return f"the fit is not ok ({result.status})"
+    from ..fitting.quality import enrolment_refusal
+
+    noisy = enrolment_refusal(result)
+    if noisy:
+        return noisy
     if result.model_fingerprint != settings.get("model_fingerprint"):
         return "fitted with another model"
     if settings.get("components") is not None and len(result.shape_coefficients) != settings["components"]:

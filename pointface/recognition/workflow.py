@@ -176,6 +176,7 @@ def enrol_files(gallery: Gallery, person: str, paths, acquisition: Acquisition =
     """Fit each file and store the plausible fits under `person`, all in one transaction.
     Unreadable files are skipped and scans without a plausible face refused (both reported);
     files already enrolled for the person are not fitted again."""
+    from ..fitting.quality import enrolment_refusal
     from ..pipeline import fit_many
 
     if not person or not person.strip():
@@ -206,6 +207,8 @@ def enrol_files(gallery: Gallery, person: str, paths, acquisition: Acquisition =
             from ..fitting.result import describe_failure
 
             report.refused.append((path, describe_failure(result)))
+        elif noisy := enrolment_refusal(result):
+            report.refused.append((path, noisy))
         else:
             good.append((path, shas[path], result))
     if good:
