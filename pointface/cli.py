@@ -416,6 +416,11 @@ def _print_fit(result):
         click.echo(f"checks      {100 * c['inlier_share']:.0f} % of the face on the scan, robust "
                    f"residual {c['robust_residual_mm']:.2f} mm, face/smooth {c['face_to_smooth']:.2f}, "
                    f"ICP fitness {c['icp_fitness']:.2f}")
+    from .fitting.quality import enrolment_refusal
+
+    noisy = enrolment_refusal(result)
+    if noisy:
+        click.echo(f"note        {noisy}")
     if "landmark_error_mm" in m:
         click.echo(f"landmarks   mean distance {m['landmark_error_mm']:.2f} mm")
     occluded = result.convergence.get("occluded_pixels")

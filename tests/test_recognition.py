@@ -177,7 +177,7 @@ def test_an_ok_fit_too_noisy_to_enrol_is_refused_and_the_limit_grows_with_range(
     g = Gallery(tmp_path / "g.sqlite")
     noisy = _result([1, 2, 3], residual_mm=2.8)
     with pytest.raises(GalleryError, match=r"b.png: not enrolled: the fit is ok but too noisy to enrol "
-                                           r"\(robust residual 2.8 mm, enrolment takes at most 2.5 mm"):
+                                           r"\(robust residual 2.80 mm, enrolment takes at most 2.50 mm"):
         g.enrol("alice", [("a.png", "h1", _result([1, 2, 3])), ("b.png", "h2", noisy)], SETTINGS)
     assert not g.people()  # all or nothing
     far = _result([1, 2, 3], residual_mm=2.8, noise_factor=1.2)  # limit 3.0 mm there
@@ -568,3 +568,4 @@ def test_a_noisy_real_frame_is_refused_for_enrolment_but_identified(tmp_path):
     enrol_files(g, "person04", [faces / "person04" / f"{f:02d}.png" for f in (0, 1, 2)])
     answer, = identify_files(g, [noisy])
     assert answer.status == "ok" and answer.match.best == "person05"
+    assert answer.fits[0].to_dict()["enrollable"] is False  # `fit --json` says so too

@@ -73,8 +73,8 @@ def enrolment_refusal(result, limits: QualityLimits = QualityLimits()) -> str | 
     residual = result.checks.get("robust_residual_mm")
     limit = limits.max_robust_residual_mm * float(result.checks.get("noise_factor", 1.0))
     if result.ok and residual is not None and residual > limit:
-        return (f"the fit is ok but too noisy to enrol (robust residual {residual:.1f} mm, "
-                f"enrolment takes at most {limit:.1f} mm at this range): enrol a calm, "
+        return (f"the fit is ok but too noisy to enrol (robust residual {residual:.2f} mm, "
+                f"enrolment takes at most {limit:.2f} mm at this range): enrol a calm, "
                 f"neutral frame; this one can be identified")
     return None
 

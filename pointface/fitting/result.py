@@ -97,10 +97,13 @@ class FitResult:
     def to_dict(self) -> dict:
         """Plain JSON-ready values; NaN and infinities (a metric of a fit that covered nothing)
         become None, so that the JSON is strict."""
+        from .quality import enrollable
+
         return finite({
             "scan": self.scan,
             "status": self.status,
             "reasons": list(self.reasons),
+            "enrollable": enrollable(self),  # ok and clean enough to enrol (quality.py)
             "shape_coefficients": list(self.shape_coefficients),
             "expression_coefficients": list(self.expression_coefficients),
             "pose": self.pose.to_dict(),
