@@ -590,8 +590,9 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
     """Fit each scan and store the fits under PERSON in the gallery.
 
     Enrolment is all or nothing for the scans that fit: a scan that cannot be read is skipped,
-    a scan without a plausible face is refused (both named on stderr), the others are stored
-    in one transaction. Nothing stored: exit 2 (unreadable) or 3 (no face). Enrolling the same
+    a scan without a plausible face, or whose fit is ok but too noisy to enrol (a robust
+    residual above 2.5 mm at 0.9 m; `fit` notes it), is refused (both named on stderr), the
+    others are stored in one transaction. Nothing stored: exit 2 (unreadable) or 3 (no face). Enrolling the same
     file twice for a person changes nothing and says so. The first enrolment fixes the
     gallery's model, method, components, band, intrinsics option and identity; later calls use
     them, and other values are refused (fits made otherwise would not compare). It ends with
@@ -861,11 +862,12 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
     (person/frame.png, with .intrinsics.json sidecars where the camera is not Kinect v1). Without
     FOLDER, PEOPLE synthetic people with SCANS Kinect v1 scans each are made (as `pointface
     synth` makes them). Every scan is fitted; then each person in turn is the stranger: the
-    first ENROLLED well-fitted frames of everyone else are enrolled, their other frames are
-    identified, and all of the stranger's frames should be rejected. Per classifier: rank-1
-    (closed set), false rejections, strangers rejected (at the gate calibrated to 5 % false
-    rejections), open-set accuracy and the detection-and-identification rate (DIR) at 1, 5 and
-    10 % false-positive identification rates.
+    first ENROLLED well-fitted frames of everyone else (ok and clean enough to enrol, as
+    `enrol` takes them) are enrolled, their other frames are identified, and all of the
+    stranger's frames should be rejected. Per classifier: rank-1 (closed set), false
+    rejections, strangers rejected (at the gate calibrated to 5 % false rejections), open-set
+    accuracy and the detection-and-identification rate (DIR) at 1, 5 and 10 % false-positive
+    identification rates.
 
     \b
     Examples:
