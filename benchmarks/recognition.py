@@ -27,7 +27,7 @@ import pandas as pd  # noqa: E402
 from common import ROOT, SHARED, machine, markdown_table, write_section  # noqa: E402
 
 from pointface.dataset import fit_dataset, person_frames, read_fit_table, write_fit_table  # noqa: E402
-from pointface.evaluation import enrolment_mask, fit_people, open_set_protocol  # noqa: E402
+from pointface.evaluation import enrollable_rows, enrolment_mask, fit_people, open_set_protocol  # noqa: E402
 from pointface.fitting import FitOptions, FitResult  # noqa: E402
 from pointface.fitting.identity_surface import SURFACE_VERSION  # noqa: E402
 from pointface.fitting.quality import QualityLimits  # noqa: E402
@@ -189,7 +189,7 @@ def main():
 
         recognition_figure(scores, "whitened", ROOT / "benchmarks" / "recognition.png")
         ok = fits.status == "ok"
-        noisy = int((ok & (fits.enrollable == 0)).sum())
+        noisy = int((ok & ~enrollable_rows(fits)).sum())
         single = one_person_enrolled(fits)
         coefficients, _ = open_set_protocol(fits, identity="coefficients")
         pitch_table, near_share, near_frr = by_pitch(scores)

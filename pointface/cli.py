@@ -341,6 +341,7 @@ def _fit_batch(paths, table_path, model_path, intrinsics, preprocessing, setting
     """Many scans: a line each, or rows of a table; exit 0 if any fitted, 3 if none had a
     plausible face, 2 if none could be read."""
     from .batch import check_table_path, fit_to_table
+    from .fitting.quality import enrollable
     from .pipeline import fit_many
 
     if not paths:
@@ -357,7 +358,8 @@ def _fit_batch(paths, table_path, model_path, intrinsics, preprocessing, setting
             path, result, error = item
             status = "error" if error else result.status
             line = error or ("; ".join(result.reasons) if result.reasons else
-                             f"RMSE {result.metrics['rmse_mm']:.2f} mm, fit {result.timings['fit_s']:.2f} s")
+                             f"RMSE {result.metrics['rmse_mm']:.2f} mm, fit {result.timings['fit_s']:.2f} s"
+                             + ("" if enrollable(result) else ", too noisy to enrol"))
             click.echo(f"{path}: {status}: {line}")
         else:  # a table row
             status = item["status"]
@@ -592,7 +594,7 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
     Enrolment is all or nothing for the scans that fit: a scan that cannot be read is skipped,
     a scan without a plausible face, or whose fit is ok but too noisy to enrol (a robust
     residual above 2.5 mm at 0.9 m; `fit` notes it), is refused (both named on stderr), the
-    others are stored in one transaction. Nothing stored: exit 2 (unreadable) or 3 (no face). Enrolling the same
+    others are stored in one transaction. Nothing stored: exit 2 (unreadable) or 3 (refused). Enrolling the same
     file twice for a person changes nothing and says so. The first enrolment fixes the
     gallery's model, method, components, band, intrinsics option and identity; later calls use
     them, and other values are refused (fits made otherwise would not compare). It ends with
@@ -632,8 +634,8 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
         click.echo(f"{path}: already enrolled for {printable(person)}, nothing to do")
     if not report.added:
         if report.skipped or report.refused:  # something was asked and nothing could be stored
-            click.echo(f"pointface: error: no scan of {printable(person)} could be fitted; gallery "
-                       "unchanged", err=True)
+            click.echo(f"pointface: error: no scan of {printable(person)} could be enrolled; "
+                       "gallery unchanged", err=True)
             sys.exit(EXIT_FIT_FAILED if report.refused else EXIT_BAD_INPUT)
         return
     covered = ""

@@ -95,14 +95,22 @@ def other_models(fits, model) -> set:
     return set(fits.model_fingerprint[fits.status == "ok"].astype(str)) - {model.fingerprint}
 
 
+def enrollable_rows(fits) -> np.ndarray:
+    """Which rows of a fit table hold fits `enrol` would take: ok, and not marked too noisy to
+    enrol in the column "enrollable" (quality.enrolment_refusal). Rows without a mark (a table
+    written before the column existed, or such rows resumed into a newer table) were ok by a
+    single, strict residual limit and count as enrollable."""
+    ok = (fits.status == "ok").to_numpy()
+    if "enrollable" not in fits:
+        return ok
+    mark = fits["enrollable"].astype(str).str.strip().str.lower()
+    return ok & ~mark.isin(["0", "0.0", "false"]).to_numpy()
+
+
 def enrolment_mask(fits, enrolled: int) -> np.ndarray:
     """Which rows of a fit table (frames in order, index 0..n-1) the protocol enrols: each
-    person's first `enrolled` fits that are ok and clean enough to enrol (the column
-    "enrollable", as `enrol` refuses the others: quality.enrolment_refusal; a table written
-    before the column existed holds only such fits)."""
-    clean = (fits.status == "ok").to_numpy()
-    if "enrollable" in fits:
-        clean = clean & (fits["enrollable"].to_numpy(float) > 0)
+    person's first `enrolled` enrollable ones (`enrollable_rows`)."""
+    clean = enrollable_rows(fits)
     rank = fits[clean].groupby("person").cumcount().reindex(fits.index).to_numpy()
     return clean & (rank < enrolled)
 

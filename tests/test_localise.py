@@ -126,6 +126,7 @@ def test_noisy_real_frame_passes_on_its_best_hypothesis(packaged_model):
     depth, label = _labelled_frame(SHARED / "data" / "kinect2-faces" / "person03" / "41.png")
     result = fit(depth, packaged_model, FitOptions(components=20))
     assert result.ok, result.reasons
+    assert result.localisation["face_hypothesis"] == 0  # the first choice, not a fallback
     assert result.checks["robust_residual_mm"] > QualityLimits().max_robust_residual_mm
     assert _nose_error_mm(packaged_model, result, depth, label) < 10.0
 

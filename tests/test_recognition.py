@@ -354,9 +354,11 @@ def test_protocol_on_separable_people():
     # a fit ok but too noisy to enrol is probed and the next clean frame enrolled in its place
     fits["enrollable"] = 1.0
     fits.loc[0, "enrollable"] = 0.0
+    fits.loc[1, "enrollable"] = np.nan  # a row resumed from a table without the column
     _, scores = open_set_protocol(fits, classifiers=["whitened"], identity="coefficients")
     known = scores[scores.enrolled]
     assert known.scan.eq("p0/0").sum() == 4 and not known.scan.eq("p0/6").any()
+    assert not known.scan.eq("p0/1").any()  # enrolled: unmarked rows count as enrollable
 
 
 def test_enrol_identify_cli_end_to_end(tmp_path):
@@ -569,3 +571,5 @@ def test_a_noisy_real_frame_is_refused_for_enrolment_but_identified(tmp_path):
     answer, = identify_files(g, [noisy])
     assert answer.status == "ok" and answer.match.best == "person05"
     assert answer.fits[0].to_dict()["enrollable"] is False  # `fit --json` says so too
+    out = CliRunner().invoke(cli, ["enrol", "someone", noisy, "--db", str(tmp_path / "h.sqlite"), "-q"])
+    assert out.exit_code == 3 and "too noisy to enrol" in out.output and "could be enrolled" in out.output
