@@ -141,6 +141,18 @@ def test_fallback_hypotheses_keep_the_tighter_residual_limit(ict_model):
     assert not result.ok or _nose_error_mm(ict_model, result, depth, label) < 20.0
 
 
+def test_profile_pass_fits_a_face_the_frontal_pass_missed(packaged_model):
+    """person03/48 (Kinect v2, mouth wide open, the head turning): the frontal pass's two
+    hypotheses lie 30-50 px from the nose and fail; the profile pass's candidates find it, and
+    its fit, turned 34 deg, puts the nose 3 mm from the label. Until session 14 what the
+    profile pass fitted turned less than 40 deg was refused."""
+    depth, label = _labelled_frame(SHARED / "data" / "kinect2-faces" / "person03" / "48.png")
+    result = fit(depth, packaged_model, FitOptions(components=20))
+    assert result.ok, result.reasons
+    assert abs(result.localisation["best"]["start_yaw_deg"]) == 50.0  # a profile start
+    assert _nose_error_mm(packaged_model, result, depth, label) < 10.0
+
+
 def test_real_kinect1_person_frame_is_not_fitted_on_the_shoulder(packaged_model):
     """A seated person, head in profile: the fit once landed on the shoulder with exit 0. Now
     either the head is fitted or the frame is refused; the shoulder never passes as a face."""

@@ -14,7 +14,7 @@ from ..models.base import NOSE_ANCHOR
 from ..pose import Pose
 from .icp import coarse_align
 from .problem import FitProblem
-from .quality import PROFILE_YAW_DEG, STATUS_IMPLAUSIBLE, STATUS_NO_FACE, STATUS_OK, assess
+from .quality import STATUS_IMPLAUSIBLE, STATUS_NO_FACE, STATUS_OK, assess
 from .result import METHODS, FitOptions, FitResult
 
 RETRY_SCORE_MARGIN = 0.1  # later hypotheses are fitted only this close to the best one's score
@@ -76,11 +76,13 @@ def fit_scan(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOp
         fitted = _fit_faces(found, model, options, range_mm, progress, common, start, located_s,
                             fallback=profiles)
         if profiles:
-            # A second chance only: when it fails too, the frontal pass's verdict stands. A face
-            # it finds turned less than PROFILE_YAW_DEG was the frontal pass's to find, which
-            # found none there (on real frames such fits were 80 mm off).
-            fitted = [(r, f) for r, f in fitted
-                      if r.ok and abs(r.pose.rotation_deg[1]) >= PROFILE_YAW_DEG]
+            # A second chance only: when it fails too, the frontal pass's verdict stands. What
+            # it fits at any yaw counts: its candidates are another look at the frame, and on
+            # real crops it found 5 frontal noses the frontal pass had ranked too low or
+            # failed to fit (4 within 10 mm, one 16 mm; session 14). Until then its faces
+            # turned less than 40 deg were refused: with the checks of session 6 such fits had
+            # been 80 mm off.
+            fitted = [(r, f) for r, f in fitted if r.ok]
         attempts += fitted
         if any(r.ok for r, _ in attempts):
             break
