@@ -878,7 +878,7 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
       pointface evaluate --model ICT-FaceKit/FaceXModel --hair-mm 8 --csv eval
     """
     from .dataset import fit_dataset, person_frames, read_fit_table
-    from .evaluation import fit_people, open_set_protocol, other_models
+    from .evaluation import enrollable_rows, fit_people, open_set_protocol, other_models
 
     from .outputs import FIGURE, TABLE, OutputPlan
 
@@ -916,9 +916,11 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
         click.echo(json.dumps(json.loads(summary.to_json(orient="records")), indent=2))
     else:
         ok = fits.status == "ok"
+        noisy = int((ok & ~enrollable_rows(fits)).sum())
         click.echo(f"{fits.person.nunique()} people, {len(fits)} scans, {int(ok.sum())} fitted "
-                   f"({len(fits) - int(ok.sum())} without a plausible face); {enrolled} enrolled "
-                   "per person, each person in turn the stranger")
+                   f"({len(fits) - int(ok.sum())} without a plausible face, {noisy} too noisy to "
+                   f"enrol and probed only); {enrolled} enrolled per person, each person in turn "
+                   "the stranger")
         shown = summary.drop(columns=["folds", "no_face_frames"]).copy()
         for col in shown.columns:
             if col not in ("classifier", "known_probes", "stranger_probes"):
