@@ -23,8 +23,8 @@ the cells' heights that a rotation and a translation of the mean face would make
 most of the falsely rejected ones; with the rigid part out, detection at 5 % false acceptance
 (DIR) rose 58.4 -> 73.7 % and the strangers rejected 74.6 -> 87.1 % (rank-1 97.3 -> 97.5 %).
 
-Measured on kinect2-faces (BENCHMARKS.md "Recognition"): the whitened classifier names 97.5 %
-of the frames right from the identity surface, 83.2 % from the coefficients.
+Measured on kinect2-faces (BENCHMARKS.md "Recognition", session 14): the whitened classifier
+names 97.6 % of the frames right from the identity surface, 83.5 % from the coefficients.
 """
 from __future__ import annotations
 
