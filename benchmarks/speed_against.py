@@ -1,6 +1,6 @@
 """Speed against an earlier revision: this checkout's fits timed frame by frame beside those of
 another git revision, in one process, on the same hard 640x480 frames and real Kinect v2 crops;
-every FitResult compared (all but its timings). The table goes to BENCHMARKS.md.
+every FitResult compared (all but its timings, in the keys both versions write). The table goes to BENCHMARKS.md.
 
 Usage: python benchmarks/speed_against.py REVISION [--frames 30] [--crops 27] [--rounds 2]
 
@@ -60,14 +60,22 @@ def fitter(package: str):
 
 
 def timed(version, depth, which):
-    """(seconds, the result without its timings as JSON, status) of one fit."""
+    """(seconds, the result without its timings, status) of one fit."""
     fit, options, ict, default = version
     start = time.perf_counter()
     result = fit(depth, ict if which == "hard" else default, options(components=20))
     seconds = time.perf_counter() - start
     record = result.to_dict()
     record.pop("timings", None)
-    return seconds, json.dumps(record, sort_keys=True, default=str), result.status
+    return seconds, record, result.status
+
+
+def same_result(a: dict, b: dict) -> bool:
+    """Two results' records equal in every key both have (a key one version added, such as
+    `enrollable`, is not a difference in the fit)."""
+    keys = sorted(a.keys() & b.keys())
+    return (json.dumps({k: a[k] for k in keys}, sort_keys=True, default=str)
+            == json.dumps({k: b[k] for k in keys}, sort_keys=True, default=str))
 
 
 def main():
@@ -103,7 +111,7 @@ def main():
                 for i, depth in enumerate(scans):
                     order = list(versions)[::1 if (i + round_) % 2 == 0 else -1]
                     runs = {v: timed(versions[v], depth, which) for v in order}
-                    same += runs[revision][1] == runs["this checkout"][1]
+                    same += same_result(runs[revision][1], runs["this checkout"][1])
                     for v in versions:
                         seconds[v].append(runs[v][0])
                     ok.append(runs["this checkout"][2] == "ok")
