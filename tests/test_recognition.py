@@ -573,3 +573,8 @@ def test_a_noisy_real_frame_is_refused_for_enrolment_but_identified(tmp_path):
     assert answer.fits[0].to_dict()["enrollable"] is False  # `fit --json` says so too
     out = CliRunner().invoke(cli, ["enrol", "someone", noisy, "--db", str(tmp_path / "h.sqlite"), "-q"])
     assert out.exit_code == 3 and "too noisy to enrol" in out.output and "could be enrolled" in out.output
+    clean = str(faces / "person05" / "01.png")
+    out = CliRunner().invoke(cli, ["fit", noisy, clean, "-q"])  # one line per scan
+    lines = {line.split(": ")[0]: line for line in out.output.splitlines()}
+    assert out.exit_code == 0 and lines[noisy].endswith("too noisy to enrol")
+    assert "too noisy" not in lines[clean]
