@@ -1,6 +1,7 @@
 """Speed against an earlier revision: this checkout's fits timed frame by frame beside those of
 another git revision, in one process, on the same hard 640x480 frames and real Kinect v2 crops;
-every FitResult compared (all but its timings, in the keys both versions write). The table goes to BENCHMARKS.md.
+every FitResult compared (all but its timings, in the keys both versions write). The table goes
+to BENCHMARKS.md.
 
 Usage: python benchmarks/speed_against.py REVISION [--frames 30] [--crops 27] [--rounds 2]
 

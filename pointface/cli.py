@@ -594,12 +594,12 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
     Enrolment is all or nothing for the scans that fit: a scan that cannot be read is skipped,
     a scan without a plausible face, or whose fit is ok but too noisy to enrol (a robust
     residual above 2.5 mm at 0.9 m; `fit` notes it), is refused (both named on stderr), the
-    others are stored in one transaction. Nothing stored: exit 2 (unreadable) or 3 (refused). Enrolling the same
-    file twice for a person changes nothing and says so. The first enrolment fixes the
-    gallery's model, method, components, band, intrinsics option and identity; later calls use
-    them, and other values are refused (fits made otherwise would not compare). It ends with
-    the head pitches the person's enrolled frames cover: identify notes probes pitched more
-    than 10 deg beyond them, which are often rejected.
+    others are stored in one transaction. Nothing stored: exit 2 (unreadable) or 3 (refused).
+    Enrolling the same file twice for a person changes nothing and says so. The first
+    enrolment fixes the gallery's model, method, components, band, intrinsics option and
+    identity; later calls use them, and other values are refused (fits made otherwise would
+    not compare). It ends with the head pitches the person's enrolled frames cover: identify
+    notes probes pitched more than 10 deg beyond them, which are often rejected.
 
     \b
     Examples:

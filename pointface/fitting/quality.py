@@ -65,9 +65,9 @@ class QualityLimits:
 
 def enrolment_refusal(result, limits: QualityLimits = QualityLimits()) -> str | None:
     """Why an ok fit is too noisy to enrol, or None (also for a fit that is not ok: its own
-    reasons say more). An enrolled frame stands for its person in
-    every later answer, so enrolment takes only fits within the fallbacks' residual limit
-    (`max_robust_residual_mm`, grown with the range): a first choice passed between that and
+    reasons say more). An enrolled frame stands for its person in every later answer, so
+    enrolment takes only fits within the fallbacks' residual limit (`max_robust_residual_mm`,
+    grown with the range): a first choice passed between that and
     `max_first_choice_residual_mm` is identified, not enrolled. Session 13 measured why: one
     open-mouthed real frame at 2.75 mm enrolled among its person's five cost rank-1 3.5 points
     and DIR at 5 % FPIR 10 (BENCHMARKS.md)."""

@@ -2,9 +2,10 @@
 
 - "surface": the measured face above the mouth as heights over the mean face, one per cell of
   10 mm (fitting/identity_surface.py). On the real people of kinect2-faces the whitened classifier
-  named 97.6 % of the frames right with it (83.5 % with the coefficients; session 14): the model's 20
-  components cannot follow a real face, the scan can. On simulated people of the model itself
-  (in its span) the coefficients reject strangers a little better (93 % against 88 %).
+  named 97.6 % of the frames right with it (83.5 % with the coefficients; session 14): the
+  model's 20 components cannot follow a real face, the scan can. On simulated people of the
+  model itself (in its span) the coefficients reject strangers a little better (93 % against
+  88 %).
 - "coefficients": the fitted shape coefficients in sigmas, as in the thesis.
 
 A gallery records which one it was enrolled with; galleries made before the identity surface

@@ -87,10 +87,10 @@ class EnrolReport:
 # trade against each other). Real people (kinect2-faces, 5 consecutive frames enrolled; BENCHMARKS.md
 # "Recognition"): genuine probes pitched at most 10 deg beyond the pitches of their best match's
 # enrolled frames were falsely rejected 7.3 % of the time (the gate's target is 5 %), 10-15 deg
-# beyond 26 %, 15-20 deg 70 %, further 95 % (session 14). So an answer says how far its probe lies beyond
-# the enrolled pitches of its best match, and notes it from POSE_NOTE_DEG on. Enrolling more
-# poses is no cure: 5 frames spread over each sequence let 77 % of strangers' frames through
-# (docs/architecture.md, session 11), so the note says that too.
+# beyond 26 %, 15-20 deg 70 %, further 95 % (session 14). So an answer says how far its probe
+# lies beyond the enrolled pitches of its best match, and notes it from POSE_NOTE_DEG on.
+# Enrolling more poses is no cure: 5 frames spread over each sequence let 77 % of strangers'
+# frames through (docs/architecture.md, session 11), so the note says that too.
 POSE_NOTE_DEG = 10.0
 
 
