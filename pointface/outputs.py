@@ -65,8 +65,19 @@ class OutputPlan:
             return False
         self._discard()
         if isinstance(exc, OSError):
-            raise InputError(f"could not write the output ({exc.strerror or exc})") from None
+            raise InputError(f"{self._failed(exc)}: could not write the output "
+                             f"({exc.strerror or exc})") from None
         return False
+
+    def _failed(self, exc: OSError) -> str:
+        """The planned output an OSError was about (by its temporary file's name, which a
+        writer may have extended with its own temporary suffix), or all of them when it does not
+        say."""
+        failed = Path(exc.filename) if isinstance(exc.filename, (str, os.PathLike)) else None
+        for name, tmp in self.temporary.items():
+            if failed is not None and failed.parent == tmp.parent and failed.name.startswith(tmp.stem):
+                return str(self.targets[name])
+        return ", ".join(map(str, self.targets.values())) or "the output"
 
     def _discard(self):
         for tmp in self.temporary.values():

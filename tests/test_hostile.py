@@ -100,6 +100,18 @@ def test_outputs_are_planned_first_and_written_all_or_none(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == before
 
 
+def test_a_failed_write_names_the_output_it_was_for(tmp_path):
+    from pointface.errors import InputError
+    from pointface.outputs import FIGURE, JSON, OutputPlan
+
+    with pytest.raises(InputError, match=r"^\S*b\.png: could not write the output \(Permission denied\)$"):
+        with OutputPlan(json=(tmp_path / "a.json", JSON), plot=(tmp_path / "b.png", FIGURE)) as plan:
+            plan["json"].write_text("{}")
+            # as plots.save_figure fails: its own temporary name beside the planned one
+            raise PermissionError(13, "Permission denied", str(plan["plot"]).replace(".png", ".part.png"))
+    assert not list(tmp_path.iterdir())
+
+
 @pytest.mark.parametrize("coefficients", ["nan,1", "1e308", "inf"])
 def test_synth_refuses_coefficients_that_make_no_face(tmp_path, coefficients):
     out = CliRunner().invoke(cli, ["synth", str(tmp_path / "s.png"), "--coefficients", coefficients])
