@@ -76,6 +76,28 @@ def _current(row: dict) -> bool:
     return recorded_version(row.get("surface_version")) == SURFACE_VERSION
 
 
+def resume_mismatch(rows: list[dict], options, model) -> str | None:
+    """What differs between the fits a table's rows hold and this run's method, component
+    count and model (by fingerprint), said in one phrase; None when nothing does. A resumed
+    table whose rows were fitted otherwise would mix fits that do not compare."""
+    fitted = [r for r in rows if isinstance(r.get("method"), str)]  # rows that say how
+    wanted = {"method": options.method, "model": model.fingerprint,
+              "components": min(options.components, model.n_components)}
+    found = {"method": {r.get("method") for r in fitted},
+             "model": {r.get("model_fingerprint") for r in fitted},
+             "components": {sum(1 for k, v in r.items() if k[:1] == "a" and k[1:].isdigit()
+                                and v is not None and v == v) for r in fitted if r.get("status") == "ok"}}
+    was, now = [], []
+    for key, values in found.items():
+        values = {v for v in values if v is not None and v == v}
+        if values - {wanted[key]}:
+            was.append(f"{key} {' and '.join(map(str, sorted(values, key=str)))}")
+            now.append(f"{key} {wanted[key]}")
+    if not was:
+        return None
+    return f"its rows were fitted with {', '.join(was)}, this run asks for {', '.join(now)}"
+
+
 def check_table_path(path: Path) -> None:
     if path.suffix.lower() not in TABLE_SUFFIXES:
         raise InputError(f"{path}: a table is .csv or .parquet")
@@ -110,6 +132,19 @@ def fit_to_table(paths, table, model_path="default", options=None, *, intrinsics
     check_table_path(table)
     paths = [Path(p) for p in paths]
     previous = read_rows(table) if resume else []
+    if previous:
+        from .fitting.result import default_components
+        from .models import load_model
+
+        options = options or FitOptions(components=20)
+        if options.components is None:
+            from dataclasses import replace
+
+            options = replace(options, components=default_components(options.method))
+        mismatch = resume_mismatch(previous, options, load_model(model_path))
+        if mismatch:
+            raise InputError(f"{table}: {mismatch}: resume with the settings it was made "
+                             f"with, or write another table")
     if not resume and journal_path(table).exists():
         journal_path(table).unlink()  # a fresh run: the old journal is not ours to continue
     finished = {str(r["scan"]): r for r in previous if r.get("status") != "error"}

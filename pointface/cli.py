@@ -371,7 +371,8 @@ def _fit_batch(paths, table_path, model_path, intrinsics, preprocessing, setting
                                  intrinsics_spec=intrinsics, preprocessing=preprocessing, workers=workers,
                                  scheduler=scheduler, resume=resume, person_from_folder=person_from_folder,
                                  on_done=done)
-            statuses = list(frame.status)
+            # this run's scans only: a resumed table also holds rows of scans not asked for
+            statuses = list(frame.status[frame.scan.astype(str).isin({str(p) for p in paths})])
         else:
             fit_many(paths, model_path or "default", settings, intrinsics_spec=intrinsics,
                      preprocessing=preprocessing, workers=workers, scheduler=scheduler, on_done=done)

@@ -65,6 +65,26 @@ def test_resume_refits_rows_of_an_older_identity_surface(people, tmp_path):
     assert frame.loc["elsewhere.png", "quality"] == 0.123
 
 
+def test_resume_refuses_a_table_fitted_with_other_settings(people, tmp_path):
+    """Resuming with another method, component count or model would mix fits that do not
+    compare: refused with one line, the table left as it was; the summary counts the scans
+    asked for, not every row the table holds."""
+    table = tmp_path / "fits.csv"
+    runner = CliRunner()
+    alice = [str(p) for p in sorted((people / "alice").glob("*.png"))]
+    assert runner.invoke(cli, ["fit", *alice, "--table", str(table), "-q"]).exit_code == 0
+    before = table.read_bytes()
+    for extra, said in ((["--components", "10"], "components 20, this run asks for components 10"),
+                        (["--method", "crs2"], "method gauss-newton, components 20, this run asks "
+                                                "for method crs2, components 10")):
+        out = runner.invoke(cli, ["fit", alice[0], "--table", str(table), "--resume", *extra])
+        assert out.exit_code == 2 and said in out.output and len(out.output.splitlines()) == 1, out.output
+        assert table.read_bytes() == before
+    out = runner.invoke(cli, ["fit", alice[0], "--table", str(table), "--resume"])
+    assert out.exit_code == 0 and "fitted 1 of 1 scans" in out.output, out.output
+    assert len(pd.read_csv(table)) == 2
+
+
 def test_many_scans_without_a_table_and_the_exit_codes(people, tmp_path):
     runner = CliRunner()
     out = runner.invoke(cli, ["fit", str(people / "alice" / "1.png"), str(people / "bob" / "3.png")])
