@@ -874,7 +874,7 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
 
     \b
     Examples:
-      pointface evaluate data/people --enrolled 5 --fits fits.csv --plot det.png
+      pointface evaluate data/people --enrolled 3 --fits fits.csv --plot det.png
       pointface evaluate --people 9 --scans 12
       pointface evaluate --model ICT-FaceKit/FaceXModel --hair-mm 8 --csv eval
     """
@@ -892,11 +892,24 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
     settings = _fit_settings(method, components, seed)
     model = load_model(model_path or "default")  # its population covariance goes to the gate
     if reuse:
+        from .batch import resume_mismatch
+
         fits = read_fit_table(fits_path)
         others = other_models(fits, model)
         if others:
             raise PointfaceError(f"{fits_path}: fitted with another model ({', '.join(sorted(others))}) "
                                  f"than {model_path or 'default'} ({model.fingerprint}); pass its --model")
+        if folder is not None:
+            unlike = _other_scans(fits, folder)
+            if unlike:
+                raise PointfaceError(f"{fits_path}: {unlike}: name another --fits, or remove it to "
+                                     f"fit {folder} again")
+        chosen = {name for name in ("method", "components")
+                  if click.get_current_context().get_parameter_source(name).name != "DEFAULT"}
+        if chosen:  # settings the user asked for, which the table's fits must have
+            mismatch = resume_mismatch(fits.to_dict("records"), settings, model)
+            if mismatch and any(name in mismatch for name in chosen):
+                raise PointfaceError(f"{fits_path}: {mismatch}")
     else:
         pairs = person_frames(folder) if folder else None
         bar = _bar(len(pairs) if pairs else people * scans, "fit", quiet)
@@ -913,6 +926,10 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
     summary, scores = open_set_protocol(fits, enrolled=enrolled, identity=identity, model=model)
     if summary.empty:
         raise PointfaceError("no person has a well-fitted frame to enrol; nothing to evaluate")
+    if not summary.known_probes.any():
+        most = int(fits[fits.status == "ok"].groupby("person").size().max())
+        raise PointfaceError(f"--enrolled {enrolled} enrols every well-fitted frame (each person "
+                             f"has at most {most}): nothing is left to probe; enrol fewer")
     if as_json:
         click.echo(json.dumps(json.loads(summary.to_json(orient="records")), indent=2))
     else:
@@ -938,6 +955,22 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
 
             best = summary.sort_values("rank1", ascending=False).classifier.iloc[0]
             recognition_figure(scores, best, outputs["plot"])
+
+
+def _other_scans(fits, folder) -> str | None:
+    """How a fit table's scans differ from FOLDER's person/frame scans, or None when they are
+    the same files."""
+    from .dataset import person_frames
+
+    def key(path):
+        return str(Path(path).resolve())
+
+    wanted = {key(p) for _, p in person_frames(folder)}
+    held = {key(p) for p in fits.scan.astype(str)}
+    if held == wanted:
+        return None
+    return (f"it holds the fits of other scans than {folder}'s ({len(wanted & held)} of its "
+            f"{len(wanted)} scans are in it, {len(held - wanted)} rows are not its)")
 
 
 def main():

@@ -422,6 +422,15 @@ def test_evaluate_a_folder_of_real_people(tmp_path):
     assert table.startswith("scan,person,status") and table.count("\n") == 13
     again = runner.invoke(cli, args + ["--plot", str(tmp_path / "det.png")])  # reads the table
     assert again.exit_code == 0 and (tmp_path / "det.png").stat().st_size > 1000
+    # the kept table is refused where it cannot answer what was asked, in one line each
+    shutil.copytree(tmp_path / "people" / "person01", tmp_path / "one" / "person01")
+    table = ["--fits", str(tmp_path / "fits.csv")]
+    for asked, said in (([str(tmp_path / "people"), "--enrolled", "6"], "nothing is left to probe"),
+                        ([str(tmp_path / "people"), "--components", "10"],
+                         "components 20, this run asks for components 10"),
+                        ([str(tmp_path / "one")], "other scans than")):
+        out = runner.invoke(cli, ["evaluate", *asked, *table])
+        assert out.exit_code == 2 and said in out.output and len(out.output.splitlines()) == 1, out.output
 
 
 def test_crafted_gallery_contents_are_one_line_errors_or_retrained(tmp_path):
