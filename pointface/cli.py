@@ -617,6 +617,9 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
             click.echo(f"pointface: skipped {p}: {'not a regular file' if os.path.exists(p) else 'file not found'}",
                        err=True)
         raise PointfaceError(f"no scan of {printable(person)} could be read; gallery unchanged")
+    from .recognition import default_path
+
+    new_gallery = not Path(db_path or default_path()).exists()
     gallery = _open_gallery(db_path, create=True, readonly=False)
     bar = _bar(len(scans), f"enrol {printable(person)}", quiet)
     try:
@@ -624,6 +627,11 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
                              _acquisition(model_path, intrinsics, method, components, near, far, band,
                                           roi, median, depth_scale, seed, identity),
                              workers=workers, on_done=(lambda _: bar.update(1)) if bar else None)
+    except BaseException:
+        if new_gallery:  # a refused first enrolment leaves no empty gallery behind
+            gallery.close()
+            gallery.path.unlink(missing_ok=True)
+        raise
     finally:
         if bar:
             bar.close()
@@ -635,8 +643,11 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
         click.echo(f"{path}: already enrolled for {printable(person)}, nothing to do")
     if not report.added:
         if report.skipped or report.refused:  # something was asked and nothing could be stored
+            if new_gallery:
+                gallery.close()
+                gallery.path.unlink(missing_ok=True)
             click.echo(f"pointface: error: no scan of {printable(person)} could be enrolled; "
-                       "gallery unchanged", err=True)
+                       + ("no gallery created" if new_gallery else "gallery unchanged"), err=True)
             sys.exit(EXIT_FIT_FAILED if report.refused else EXIT_BAD_INPUT)
         return
     covered = ""

@@ -51,6 +51,9 @@ def fit_scan(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOp
         options = replace(options, components=default_components(options.method))
     if options.components < 0:
         raise InputError(f"components must be >= 0, got {options.components}")
+    if options.components == 0 and options.method != "gauss-newton":
+        raise InputError(f"--method {options.method} searches shape coefficients: components "
+                         f"must be >= 1 (gauss-newton fits the pose alone with 0)")
     if options.expression is None:
         options = replace(options, expression=bool(model.n_expressions)
                           and options.method == "gauss-newton")

@@ -615,6 +615,8 @@ def _unfit_reason(result, settings) -> str | None:
                 f"{settings['components']}")
     if not all(math.isfinite(a) for a in result.shape_coefficients):
         return "coefficients that are not finite"
+    if settings.get("identity") != "surface" and not result.shape_coefficients:
+        return "no shape coefficients to compare (fitted with 0 components)"
     if settings.get("identity") == "surface":
         if not result.identity_surface:
             return "no identity surface (a fit made before pointface measured it)"

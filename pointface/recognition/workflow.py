@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import GalleryError
+from ..errors import GalleryError, InputError
 from .gallery import Gallery, file_sha256, printable
 from .identity import identity_vector
 from .classifiers import DEFAULT_CLASSIFIER
@@ -50,8 +50,8 @@ class Acquisition:
             model_path = ModelSpec(str(model_path), stored["model_landmarks"])
         landmarks = model_path.landmarks if isinstance(model_path, ModelSpec) else None
         method = self.method or stored.get("method") or DEFAULT_METHOD
-        components = (self.components if self.components is not None
-                      else stored.get("components") or default_components(method))
+        components = next(c for c in (self.components, stored.get("components"),
+                                      default_components(method)) if c is not None)
         near, far = self.near_mm, self.far_mm
         if near is None and far is None and isinstance(stored.get("band"), list):
             near, far = stored["band"]
@@ -68,6 +68,9 @@ class Acquisition:
             from ..fitting.identity_surface import SURFACE_VERSION
 
             settings["surface_version"] = SURFACE_VERSION
+        elif not components:
+            raise InputError("a gallery that compares shape coefficients needs --components of "
+                             "at least 1")
         return model_path, options, preprocessing, settings, intrinsics
 
 
