@@ -596,7 +596,8 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
     a scan without a plausible face, or whose fit is ok but too noisy to enrol (a robust
     residual above 2.5 mm at 0.9 m; `fit` notes it), is refused (both named on stderr), the
     others are stored in one transaction. Nothing stored: exit 2 (unreadable) or 3 (refused).
-    Enrolling the same file twice for a person changes nothing and says so. The first
+    Enrolling the same file twice for a person changes nothing and says so; a file enrolled
+    for another person is refused. The first
     enrolment fixes the gallery's model, method, components, band, intrinsics option and
     identity; later calls use them, and other values are refused (fits made otherwise would
     not compare). It ends with the head pitches the person's enrolled frames cover: identify

@@ -157,6 +157,8 @@ def test_gallery_transactions_duplicates_and_settings_checks(tmp_path):
         g.enrol("bob", [("c.png", "h3", _result([0, 0]))], SETTINGS)
     with pytest.raises(GalleryError, match="not ok"):
         g.enrol("bob", [("c.png", "h3", _result([0, 0, 0], status="no-face"))], SETTINGS)
+    with pytest.raises(GalleryError, match="a2.png: not enrolled: the same file is enrolled for alice"):
+        g.enrol("bob", [("c.png", "h3", _result([0, 0, 0])), ("a2.png", "h1", _result([1, 2, 3]))], SETTINGS)
     with pytest.raises(GalleryError, match="components 3, not 10"):
         g.check_settings({**SETTINGS, "components": 10})
     with pytest.raises(GalleryError, match="band auto"):
@@ -376,6 +378,8 @@ def test_enrol_identify_cli_end_to_end(tmp_path):
     assert out.exit_code == 0 and "enrolled 2 scan(s) of alice" in out.output and "skipped" in out.output
     out = runner.invoke(cli, ["enrol", "alice", str(tmp_path / "alice0.png"), "--db", db])
     assert "already enrolled" in out.output
+    out = runner.invoke(cli, ["enrol", "bob", str(tmp_path / "alice0.png"), "--db", db])
+    assert out.exit_code == 3 and "the same file is enrolled for alice" in out.output, out.output
     out = runner.invoke(cli, ["enrol", "bob", str(tmp_path / "bob0.png"), "--db", db, "--components", "10"])
     assert out.exit_code == 2 and "components 20, not 10" in out.output
     runner.invoke(cli, ["enrol", "bob", str(tmp_path / "bob0.png"), str(tmp_path / "bob1.png"), "--db", db])

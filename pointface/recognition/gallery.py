@@ -372,8 +372,11 @@ class Gallery:
                 # inside the transaction, where no other writer can come between: two first
                 # enrolments with different settings must not both be stored
                 self.check_settings(settings)
-                for path, _, result in fits:
+                for path, sha, result in fits:
                     problem = _unfit_reason(result, settings)
+                    others = [name for name in self.people_with_scan(sha) if name != person]
+                    if others:  # one frame standing for two people would make them look alike
+                        problem = f"the same file is enrolled for {', '.join(map(printable, others))}"
                     if problem:
                         raise GalleryError(f"{path}: not enrolled: {problem}")
                 if not self.settings():
@@ -411,6 +414,12 @@ class Gallery:
     def has_scan(self, person: str, sha: str) -> bool:
         return self._read("SELECT 1 FROM scans JOIN people ON people.id = person_id "
                           "WHERE name = ? AND sha256 = ?", (person, sha)).fetchone() is not None
+
+    def people_with_scan(self, sha: str) -> list[str]:
+        """The people a file (by its sha256) is enrolled for."""
+        return [r[0] for r in self._read("SELECT DISTINCT name FROM scans JOIN people ON "
+                                         "people.id = person_id WHERE sha256 = ? ORDER BY name",
+                                         (sha,)).fetchall()]
 
     def remove(self, person: str) -> int:
         self._upgrade()

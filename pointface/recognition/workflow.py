@@ -177,8 +177,9 @@ def _model_and_settings(gallery, acquisition):
 def enrol_files(gallery: Gallery, person: str, paths, acquisition: Acquisition = Acquisition(), *,
                 workers: int = 1, on_done=None) -> EnrolReport:
     """Fit each file and store the plausible fits under `person`, all in one transaction.
-    Unreadable files are skipped and scans without a plausible face refused (both reported);
-    files already enrolled for the person are not fitted again."""
+    Unreadable files are skipped and scans without a plausible face refused (both reported), as
+    are files already enrolled for another person; files already enrolled for this person are
+    not fitted again."""
     from ..fitting.quality import enrolment_refusal
     from ..pipeline import fit_many
 
@@ -198,6 +199,13 @@ def enrol_files(gallery: Gallery, person: str, paths, acquisition: Acquisition =
             continue
         if gallery.has_scan(person, sha) or sha in shas.values():
             report.duplicates.append(str(path))
+            continue
+        others = gallery.people_with_scan(sha)
+        if others:  # one frame standing for two people would make them look alike
+            names = ", ".join(map(printable, others))
+            report.refused.append((str(path), f"the same file is enrolled for {names}: a scan "
+                                              f"stands for one person (`gallery remove` first if "
+                                              f"it was enrolled by mistake)"))
             continue
         shas[str(path)] = sha
         todo.append(path)
