@@ -490,8 +490,11 @@ def synth(output, model_path, seed, coefficients, hair_mm, clean, intrinsics):
         if not all(np.isfinite(given)) or max(map(abs, given)) > MAX_SYNTH_SIGMA:
             raise click.BadParameter(f"coefficients must be finite numbers within "
                                      f"+-{MAX_SYNTH_SIGMA:g} sigma", param_hint="--coefficients")
+        if len(given) > model.n_components:
+            raise click.BadParameter(f"{len(given)} values, but the model has "
+                                     f"{model.n_components} components", param_hint="--coefficients")
         alpha = np.zeros(model.n_components)
-        alpha[:len(given)] = given[:model.n_components]
+        alpha[:len(given)] = given
     sensor = SensorModel(noise=not clean, quantise=not clean, holes=not clean)
     scan, truth = synthesize(model, rng=np.random.default_rng(seed), coefficients=alpha,
                              intrinsics=k, hair_mm=hair_mm, sensor=sensor)

@@ -201,10 +201,13 @@ def depth_band(depth: DepthMap, near_mm: float, far_mm: float) -> DepthMap:
         raise InputError(f"depth band: near ({near_mm:g} mm) must be below far ({far_mm:g} mm)")
     d = depth.depth_mm
     kept = np.where((d >= near_mm) & (d <= far_mm), d, 0.0)
-    if (kept > 0).sum() < MIN_VALID_PIXELS:
+    inside = int((kept > 0).sum())
+    if inside < MIN_VALID_PIXELS:
         valid = d[d > 0]
-        raise InputError(f"{depth.source}: nothing inside the depth band {near_mm:g}-{far_mm:g} mm "
-                         f"(the scan spans {valid.min():.0f}-{valid.max():.0f} mm; "
+        low, middle, high = np.percentile(valid, [5, 50, 95])
+        what = "nothing" if not inside else f"only {inside} pixels (a face needs {MIN_VALID_PIXELS})"
+        raise InputError(f"{depth.source}: {what} inside the depth band {near_mm:g}-{far_mm:g} mm "
+                         f"(most of the scan lies at {low:.0f}-{high:.0f} mm, median {middle:.0f}; "
                          "change --near/--far or leave them out)")
     return depth.with_depth(kept)
 

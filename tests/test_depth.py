@@ -78,6 +78,11 @@ def test_band_and_empty_band(synthetic_scan):
     assert kept.min() >= 700 and kept.max() <= 800
     with pytest.raises(InputError, match="nothing inside the depth band 300-400 mm"):
         depth_band(d, 300, 400)
+    few = d.depth_mm.copy()
+    few[:3, :3] = 350.0  # 9 pixels in the band: too few for a face, and said so
+    with pytest.raises(InputError, match=r"only 9 pixels \(a face needs \d+\) inside the depth band 300-400 mm"
+                                         r" \(most of the scan lies at \d+-\d+ mm"):
+        depth_band(d.with_depth(few), 300, 400)
 
 
 def test_roi_crop_shifts_principal_point(synthetic_scan):

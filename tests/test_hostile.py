@@ -136,10 +136,11 @@ def test_zero_components_are_refused_where_they_cannot_work_and_leave_no_gallery
     assert out.exit_code == 0 and "alice" in out.output, out.output  # the gallery's 0 is kept
 
 
-@pytest.mark.parametrize("coefficients", ["nan,1", "1e308", "inf"])
-def test_synth_refuses_coefficients_that_make_no_face(tmp_path, coefficients):
+@pytest.mark.parametrize("coefficients, said", [("nan,1", "finite"), ("1e308", "finite"),
+                                                ("inf", "finite"), (",".join(["1"] * 21), "21 values")])
+def test_synth_refuses_coefficients_that_make_no_face(tmp_path, coefficients, said):
     out = CliRunner().invoke(cli, ["synth", str(tmp_path / "s.png"), "--coefficients", coefficients])
-    assert out.exit_code == 2 and "finite" in out.output and not list(tmp_path.iterdir())
+    assert out.exit_code == 2 and said in out.output and not list(tmp_path.iterdir())
 
 
 def _npz_model(path, **override):
