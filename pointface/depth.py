@@ -156,9 +156,13 @@ def _read_image(path: Path) -> np.ndarray:
     except Image.DecompressionBombError:
         raise InputError(f"{path}: its header claims more pixels than a depth map can have "
                          f"({MAX_PIXELS} at most)") from None
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
-        # ValueError: e.g. a text chunk beyond PIL's limit
-        raise InputError(f"{path}: not a readable image ({exc.__class__.__name__})") from None
+    except UnidentifiedImageError:
+        raise InputError(f"{path}: not a readable image (neither PNG nor another format "
+                         f"Pillow knows)") from None
+    except (OSError, SyntaxError, ValueError) as exc:
+        # ValueError: e.g. a text chunk beyond PIL's limit; OSError: a truncated or damaged file
+        reason = getattr(exc, "strerror", None) or str(exc) or exc.__class__.__name__
+        raise InputError(f"{path}: not a readable image (damaged or cut short: {reason})") from None
 
 
 def _read_npy(path: Path) -> np.ndarray:

@@ -64,8 +64,12 @@ def test_colour_and_8bit_png_refused(tmp_path):
     with pytest.raises(InputError, match="gray.png: 8-bit"):
         load_depth(tmp_path / "gray.png")
     (tmp_path / "junk.png").write_bytes(b"not a png")
-    with pytest.raises(InputError, match="junk.png: not a readable image"):
+    with pytest.raises(InputError, match=r"junk.png: not a readable image \(neither PNG nor"):
         load_depth(tmp_path / "junk.png")
+    Image.fromarray(np.full((480, 640), 900, np.uint16)).save(tmp_path / "whole.png")
+    (tmp_path / "cut.png").write_bytes((tmp_path / "whole.png").read_bytes()[:200])
+    with pytest.raises(InputError, match=r"cut.png: not a readable image \(damaged or cut short: \w"):
+        load_depth(tmp_path / "cut.png")
     with pytest.raises(InputError, match="file not found"):
         load_depth(tmp_path / "missing.png")
 
