@@ -192,8 +192,9 @@ def cli():
       pointface enrol alice scans/alice/*.png  store fits of a person in the gallery
       pointface identify probe.png             who is it (or unknown)?
 
-    Depth maps are 16-bit PNG in mm (0 = no data), .npy or MATLAB .mat arrays. Every command
-    answers --help. Bad input ends with one line on stderr and exit status 2.
+    Depth maps are 16-bit PNG in mm (0 = no data), .npy or MATLAB .mat arrays; point clouds
+    .pcd or .ply. Every command answers --help. Bad input ends with one line on stderr and exit
+    status 2; a readable scan with no plausible face ends with its reasons and exit status 3.
     """
 
 
@@ -775,7 +776,13 @@ def gallery():
 @_db_option
 @click.option("--json", "as_json", is_flag=True, help="Print as JSON.")
 def gallery_list(db_path, as_json):
-    """The enrolled people and how many scans each has."""
+    """The enrolled people and how many scans each has.
+
+    \b
+    Examples:
+      pointface gallery list
+      pointface gallery list --db team.sqlite --json
+    """
     from .recognition.gallery import printable
 
     g = _open_gallery(db_path)
@@ -799,7 +806,13 @@ def gallery_list(db_path, as_json):
 @_db_option
 @click.option("--json", "as_json", is_flag=True, help="Print as JSON.")
 def gallery_show(person, db_path, as_json):
-    """The scans of one person: file, fit quality and first coefficients."""
+    """The scans of one person: file, fit quality and first coefficients.
+
+    \b
+    Examples:
+      pointface gallery show alice
+      pointface gallery show alice --json
+    """
     from .recognition.gallery import printable
 
     rows = _open_gallery(db_path).scans(person)
@@ -817,7 +830,13 @@ def gallery_show(person, db_path, as_json):
 @click.argument("person")
 @_db_option
 def gallery_remove(person, db_path):
-    """Remove a person and all of their scans."""
+    """Remove a person and all of their scans (the trained classifier is retrained on the
+    next identify).
+
+    \b
+    Example:
+      pointface gallery remove alice --db team.sqlite
+    """
     from .recognition.gallery import printable
 
     g = _open_gallery(db_path, readonly=False)
@@ -830,7 +849,12 @@ def gallery_remove(person, db_path):
 @_db_option
 def gallery_export(output, db_path):
     """Write every enrolled scan as a CSV row: person, file, quality, pose, coefficients a1..aN,
-    expression e1..eM and identity surface s1..sC."""
+    expression e1..eM and identity surface s1..sC.
+
+    \b
+    Example:
+      pointface gallery export fits.csv
+    """
     from .outputs import TABLE, OutputPlan
 
     outputs = OutputPlan(output=(output, TABLE))
@@ -860,7 +884,7 @@ def gallery_export(output, db_path):
 @click.option("--seed", type=int, default=0, show_default=True, help="People, poses and noise.")
 @click.option("--fits", "fits_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="A fit table (CSV): read it instead of fitting when it exists, else write it.")
-@click.option("--csv", "csv_prefix", type=click.Path(path_type=Path), default=None,
+@click.option("--csv", "csv_prefix", type=click.Path(path_type=Path), default=None, metavar="PREFIX",
               help="Write PREFIX_summary.csv and PREFIX_scores.csv.")
 @click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Write the DET curves and a confusion matrix as a PNG.")

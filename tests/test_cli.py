@@ -102,6 +102,7 @@ def test_model_info(runner):
     assert out.exit_code == 0
     info = json.loads(out.output)
     assert info["shape_components"] > 10 and "nose_tip" in info["landmarks"]
+    assert 1.0 < info["vertex_rms_mm_at_1_sigma_first"][0] < 20.0  # mm a face varies by, per vertex
 
 
 def test_enrol_refuses_and_identify_says_no_face_for_a_faceless_scan(runner, tmp_path):
@@ -111,8 +112,7 @@ def test_enrol_refuses_and_identify_says_no_face_for_a_faceless_scan(runner, tmp
     wall = write_png(tmp_path / "wall.png", synthesize_non_face("wall", rng=np.random.default_rng(4)))
     out = runner.invoke(cli, ["enrol", "alice", str(wall), "--db", db])
     assert out.exit_code == 3 and "refused" in out.output and "wall.png" in out.output
-    assert not (tmp_path / "g.sqlite").exists() or "alice" not in runner.invoke(
-        cli, ["gallery", "list", "--db", db]).output
+    assert not (tmp_path / "g.sqlite").exists()  # a refused first enrolment creates no gallery
     for seed in (1, 2):
         runner.invoke(cli, ["synth", str(tmp_path / f"a{seed}.png"), "--seed", str(seed),
                             "--coefficients", "2,1,-1"])

@@ -107,7 +107,10 @@ class MorphableModel:
             "name": self.name, "source": self.source, "fingerprint": self.fingerprint,
             "vertices": self.n_vertices, "triangles": int(len(self.triangles)),
             "shape_components": self.n_components,
-            "sigma_mm_first": [round(float(s), 3) for s in self.sigma[:5]],
+            # one sigma of each of the first components as the RMS displacement of a vertex
+            # (sigma itself scales a unit basis vector over all 3n coordinates)
+            "vertex_rms_mm_at_1_sigma_first": [round(float(s / np.sqrt(self.n_vertices)), 3)
+                                               for s in self.sigma[:5]],
             "expression_components": self.n_expressions,
             "expression_names": list(self.expression_names),
             "landmarks": {k: int(v) for k, v in self.landmarks.items()},
