@@ -411,10 +411,15 @@ def _print_fit(result):
                f"fit {result.timings['fit_s']:.2f} s (total {result.timings.get('total_s', 0):.2f} s)")
     click.echo(f"pose        rotation ({rot}) deg, translation ({tr}) mm, scale {p.scale:.3f}")
     click.echo(f"shape       {coeffs}{more}")
-    click.echo(f"error       delta_r {m['relative_error_percent']:.2f} % (mean face "
-               f"{result.initial_metrics['relative_error_percent']:.2f} %), mean |d| "
-               f"{m['mean_abs_mm']:.2f} mm, RMSE {m['rmse_mm']:.2f} mm, coverage "
-               f"{100 * m['coverage']:.0f} % of {m['pixels']} pixels")
+    from .fitting import FitOptions  # the CLI fits with its miss penalty
+
+    # The thesis's errors are over every pixel of the face region (hair, neck and what the
+    # fit left out as occluders included), so the mean face at the start can score better.
+    click.echo(f"error       delta_r {m['relative_error_percent']:.2f} % of the region's depth "
+               f"range (mean face at the start {result.initial_metrics['relative_error_percent']:.2f} %), "
+               f"mean |d| {m['mean_abs_mm']:.2f} mm (uncovered pixels count "
+               f"{FitOptions().miss_penalty_mm:g} mm), RMSE {m['rmse_mm']:.2f} mm where the model "
+               f"covers the scan, coverage {100 * m['coverage']:.0f} % of {m['pixels']} pixels")
     c = result.checks
     if c.get("robust_residual_mm") is not None:
         click.echo(f"checks      {100 * c['inlier_share']:.0f} % of the face on the scan, robust "
