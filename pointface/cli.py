@@ -274,6 +274,8 @@ def fit(scans, model_path, intrinsics, method, components, near, far, band, roi,
     from .batch import expand_scans
 
     paths = expand_scans(scans)
+    if table_path is None and (resume or person_from_folder):
+        raise PointfaceError("--resume and --person-from-folder are for a --table")
     if table_path is not None or len(paths) != 1:
         if json_path or mesh or plot or landmarks or keep_failed:
             raise PointfaceError("--json, --mesh, --plot, --landmarks and --keep-failed are for one "
@@ -585,7 +587,7 @@ def _acquisition(model_path, intrinsics, method, components, near, far, band, ro
 
 @cli.command(context_settings=CONTEXT)
 @click.argument("person")
-@click.argument("scans", nargs=-1, required=True, type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("scans", nargs=-1, required=True, type=click.Path(path_type=Path))
 @_db_option
 @_model_option
 @_fit_options
@@ -615,13 +617,18 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
     \b
     Examples:
       pointface enrol alice scans/alice/*.png
+      pointface enrol alice scans/alice/            every scan in the folder
       pointface enrol bob bob1.png bob2.png --db team.sqlite --workers 2
     """
+    from .batch import expand_scans
     from .recognition.gallery import printable
     from .recognition.workflow import POSE_NOTE_DEG, enrol_files
 
     import os
 
+    scans = expand_scans(scans)  # folders and patterns as `fit` takes them
+    if not scans:
+        raise PointfaceError("no scans matched")
     if not any(os.path.isfile(p) for p in scans):  # nothing to enrol: do not create a gallery
         for p in scans:
             click.echo(f"pointface: skipped {p}: {'not a regular file' if os.path.exists(p) else 'file not found'}",
@@ -646,7 +653,7 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
         if bar:
             bar.close()
     for path, reason in report.skipped:
-        click.echo(f"pointface: skipped {path}: {reason}", err=True)
+        _skipped(path, reason)
     for path, reason in report.refused:
         click.echo(f"pointface: refused {path}: {reason}", err=True)
     for path in report.duplicates:
@@ -669,7 +676,7 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
 
 
 @cli.command(context_settings=CONTEXT)
-@click.argument("probes", nargs=-1, required=True, type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("probes", nargs=-1, required=True, type=click.Path(path_type=Path))
 @_db_option
 @_model_option
 @_fit_options
@@ -723,7 +730,10 @@ def identify(probes, db_path, model_path, intrinsics, method, components, near, 
 
     from .outputs import JSON, OutputPlan
 
+    from .batch import expand_scans
+
     outputs = OutputPlan(json=(json_path, JSON))
+    probes = expand_scans(probes)  # folders and patterns as `fit` takes them
     gallery = _open_gallery(db_path, readonly=None)
     bar = _bar(len(probes), "identify", quiet)
     try:
@@ -738,7 +748,7 @@ def identify(probes, db_path, model_path, intrinsics, method, components, near, 
     to_stdout = json_path is not None and str(json_path) == "-"
     for answer in answers:
         if answer.status == "error":
-            click.echo(f"pointface: skipped {answer.scan}: {answer.reasons[0]}", err=True)
+            _skipped(answer.scan, answer.reasons[0])
         elif to_stdout:
             continue
         elif answer.match is None:
@@ -999,6 +1009,12 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
 
             best = summary.sort_values("rank1", ascending=False).classifier.iloc[0]
             recognition_figure(scores, best, outputs["plot"])
+
+
+def _skipped(path, reason: str) -> None:
+    """The line for a scan that could not be read (the reason may name the file already)."""
+    said = reason if str(reason).startswith(f"{path}:") else f"{path}: {reason}"
+    click.echo(f"pointface: skipped {said}", err=True)
 
 
 def _other_scans(fits, folder) -> str | None:

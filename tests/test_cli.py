@@ -23,6 +23,30 @@ def test_help_reads_like_a_manual(runner):
     assert "Examples:" in fit_help and "--method" in fit_help
 
 
+def test_every_gallery_command_has_examples(runner):
+    for command in ("list", "show", "remove", "export"):
+        assert "Example" in runner.invoke(cli, ["gallery", command, "--help"]).output, command
+
+
+def test_enrol_and_identify_take_folders_and_patterns_as_fit_does(runner, tmp_path):
+    (tmp_path / "alice").mkdir()
+    for seed in (1, 2):
+        runner.invoke(cli, ["synth", str(tmp_path / "alice" / f"{seed}.png"), "--seed", str(seed),
+                            "--coefficients", "2,1"])
+    db = str(tmp_path / "g.sqlite")
+    out = runner.invoke(cli, ["enrol", "alice", str(tmp_path / "alice"), "--db", db, "-q"])
+    assert out.exit_code == 0 and "enrolled 2 scan(s) of alice" in out.output, out.output
+    out = runner.invoke(cli, ["identify", str(tmp_path / "alice" / "*.png"), "--db", db, "-q"])
+    assert out.exit_code == 0 and out.output.count(": alice (evidence") == 2, out.output
+    out = runner.invoke(cli, ["identify", str(tmp_path / "none.png"), "--db", db, "-q"])
+    assert out.exit_code == 2 and out.output.count("none.png") == 1, out.output  # named once
+    (tmp_path / "empty").mkdir()
+    out = runner.invoke(cli, ["enrol", "bob", str(tmp_path / "empty"), "--db", db])
+    assert out.exit_code == 2 and "no scans matched" in out.output
+    out = runner.invoke(cli, ["fit", str(tmp_path / "alice" / "1.png"), "--resume"])
+    assert out.exit_code == 2 and "for a --table" in out.output
+
+
 def test_synth_then_fit_writes_everything(runner, tmp_path):
     scan = tmp_path / "scan.png"
     assert runner.invoke(cli, ["synth", str(scan), "--seed", "7"]).exit_code == 0
