@@ -10,7 +10,7 @@ The public API is imported lazily, so that `import pointface` (and `pointface --
 Identifier, open_set_protocol) and figures that return matplotlib Figures (fit_figure,
 recognition_figure).
 """
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 _API = {
     "Intrinsics": "camera", "KINECT_V1": "camera", "KINECT_V2": "camera",
