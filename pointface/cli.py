@@ -336,6 +336,9 @@ def fit(scans, model_path, intrinsics, method, components, near, far, band, roi,
             click.echo(json.dumps(finite(result.to_dict()), indent=2, allow_nan=False))
     if not quiet and str(json_path) != "-":
         _print_fit(result)
+        if components is not None and components > model.n_components:
+            click.echo(f"note        the model has {model.n_components} shape components: "
+                       f"fitted all of them, not {components}")
     result.raise_for_status()
 
 

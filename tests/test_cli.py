@@ -45,6 +45,8 @@ def test_enrol_and_identify_take_folders_and_patterns_as_fit_does(runner, tmp_pa
     assert out.exit_code == 2 and "no scans matched" in out.output
     out = runner.invoke(cli, ["fit", str(tmp_path / "alice" / "1.png"), "--resume"])
     assert out.exit_code == 2 and "for a --table" in out.output
+    out = runner.invoke(cli, ["fit", str(tmp_path / "alice" / "1.png"), "--components", "50"])
+    assert out.exit_code == 0 and "has 20 shape components: fitted all of them, not 50" in out.output
 
 
 def test_synth_then_fit_writes_everything(runner, tmp_path):
