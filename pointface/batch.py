@@ -76,10 +76,12 @@ def _current(row: dict) -> bool:
     return recorded_version(row.get("surface_version")) == SURFACE_VERSION
 
 
-def resume_mismatch(rows: list[dict], options, model) -> str | None:
+def resume_mismatch(rows: list[dict], options, model,
+                    keys=("method", "components", "model")) -> str | None:
     """What differs between the fits a table's rows hold and this run's method, component
-    count and model (by fingerprint), said in one phrase; None when nothing does. A resumed
-    table whose rows were fitted otherwise would mix fits that do not compare."""
+    count and model (by fingerprint; only those of `keys`), said in one phrase; None when
+    nothing does. A resumed table whose rows were fitted otherwise would mix fits that do not
+    compare."""
     fitted = [r for r in rows if isinstance(r.get("method"), str)]  # rows that say how
     wanted = {"method": options.method, "model": model.fingerprint,
               "components": min(options.components, model.n_components)}
@@ -89,7 +91,9 @@ def resume_mismatch(rows: list[dict], options, model) -> str | None:
                                 and v is not None and v == v) for r in fitted if r.get("status") == "ok"}}
     was, now = [], []
     for key, values in found.items():
-        values = {v for v in values if v is not None and v == v}
+        if key not in keys:
+            continue
+        values = {str(v) if key == "model" else v for v in values if v is not None and v == v}
         if values - {wanted[key]}:
             was.append(f"{key} {' and '.join(map(str, sorted(values, key=str)))}")
             now.append(f"{key} {wanted[key]}")
@@ -131,16 +135,11 @@ def fit_to_table(paths, table, model_path="default", options=None, *, intrinsics
     table = Path(table)
     check_table_path(table)
     paths = [Path(p) for p in paths]
+    options = (options or FitOptions()).resolved()
     previous = read_rows(table) if resume else []
     if previous:
-        from .fitting.result import default_components
         from .models import load_model
 
-        options = options or FitOptions(components=20)
-        if options.components is None:
-            from dataclasses import replace
-
-            options = replace(options, components=default_components(options.method))
         mismatch = resume_mismatch(previous, options, load_model(model_path))
         if mismatch:
             raise InputError(f"{table}: {mismatch}: resume with the settings it was made "
@@ -175,7 +174,7 @@ def fit_to_table(paths, table, model_path="default", options=None, *, intrinsics
             on_done(row)
 
     try:
-        fit_many(todo, model_path, options or FitOptions(components=20), intrinsics_spec=intrinsics_spec,
+        fit_many(todo, model_path, options, intrinsics_spec=intrinsics_spec,
                  preprocessing=preprocessing or Preprocessing(), workers=workers, scheduler=scheduler,
                  on_done=record)
     finally:

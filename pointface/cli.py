@@ -124,12 +124,10 @@ def _preprocessing(near, far, band, roi, median, depth_scale):
 
 
 def _fit_settings(method, components, seed, **extra):
-    from .fitting import DEFAULT_METHOD, FitOptions, default_components
+    from .fitting import DEFAULT_METHOD, FitOptions
 
-    method = method or DEFAULT_METHOD
-    if components is None:
-        components = default_components(method)
-    return FitOptions(method=method, components=components, seed=seed, **extra)
+    return FitOptions(method=method or DEFAULT_METHOD, components=components, seed=seed,
+                      **extra).resolved()
 
 
 class Progress:
@@ -620,7 +618,7 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
     \b
     Examples:
       pointface enrol alice scans/alice/*.png
-      pointface enrol alice scans/alice/            every scan in the folder
+      pointface enrol alice scans/alice/            every scan in it and its subfolders
       pointface enrol bob bob1.png bob2.png --db team.sqlite --workers 2
     """
     from .batch import expand_scans
@@ -638,20 +636,18 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
                        err=True)
         raise PointfaceError(f"no scan of {printable(person)} could be read; gallery unchanged")
     from .recognition import default_path
+    from .recognition.workflow import check_first_enrolment
 
+    acquisition = _acquisition(model_path, intrinsics, method, components, near, far, band, roi,
+                               median, depth_scale, seed, identity)
     new_gallery = not Path(db_path or default_path()).exists()
+    if new_gallery:  # bad settings or model: refused before the gallery file is created
+        check_first_enrolment(acquisition)
     gallery = _open_gallery(db_path, create=True, readonly=False)
     bar = _bar(len(scans), f"enrol {printable(person)}", quiet)
     try:
-        report = enrol_files(gallery, person, scans,
-                             _acquisition(model_path, intrinsics, method, components, near, far, band,
-                                          roi, median, depth_scale, seed, identity),
-                             workers=workers, on_done=(lambda _: bar.update(1)) if bar else None)
-    except BaseException:
-        if new_gallery:  # a refused first enrolment leaves no empty gallery behind
-            gallery.close()
-            gallery.path.unlink(missing_ok=True)
-        raise
+        report = enrol_files(gallery, person, scans, acquisition, workers=workers,
+                             on_done=(lambda _: bar.update(1)) if bar else None)
     finally:
         if bar:
             bar.close()
@@ -663,11 +659,11 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
         click.echo(f"{path}: already enrolled for {printable(person)}, nothing to do")
     if not report.added:
         if report.skipped or report.refused:  # something was asked and nothing could be stored
-            if new_gallery:
-                gallery.close()
-                gallery.path.unlink(missing_ok=True)
+            # A new gallery stays, empty: removing it could remove one another process has
+            # created and enrolled into meanwhile.
             click.echo(f"pointface: error: no scan of {printable(person)} could be enrolled; "
-                       + ("no gallery created" if new_gallery else "gallery unchanged"), err=True)
+                       + ("the new gallery holds no one" if new_gallery else "gallery unchanged"),
+                       err=True)
             sys.exit(EXIT_FIT_FAILED if report.refused else EXIT_BAD_INPUT)
         return
     covered = ""
@@ -737,6 +733,8 @@ def identify(probes, db_path, model_path, intrinsics, method, components, near, 
 
     outputs = OutputPlan(json=(json_path, JSON))
     probes = expand_scans(probes)  # folders and patterns as `fit` takes them
+    if not probes:
+        raise PointfaceError("no scans matched")
     gallery = _open_gallery(db_path, readonly=None)
     bar = _bar(len(probes), "identify", quiet)
     try:
@@ -901,7 +899,9 @@ def gallery_export(output, db_path):
               help="Camera of FOLDER's scans that have no sidecar (default kinect-v1).")
 @click.option("--seed", type=int, default=0, show_default=True, help="People, poses and noise.")
 @click.option("--fits", "fits_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="A fit table (CSV): read it instead of fitting when it exists, else write it.")
+              help="A fit table (CSV): read it instead of fitting when it exists (refused when it "
+                   "holds other scans than FOLDER's, or fits of another --method or --components), "
+                   "else write it.")
 @click.option("--csv", "csv_prefix", type=click.Path(path_type=Path), default=None, metavar="PREFIX",
               help="Write PREFIX_summary.csv and PREFIX_scores.csv.")
 @click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), default=None,
@@ -959,13 +959,12 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
         if folder is not None:
             unlike = _other_scans(fits, folder)
             if unlike:
-                raise PointfaceError(f"{fits_path}: {unlike}: name another --fits, or remove it to "
-                                     f"fit {folder} again")
+                raise PointfaceError(f"{fits_path}: {unlike}: name another --fits to fit {folder}")
         chosen = {name for name in ("method", "components")
                   if click.get_current_context().get_parameter_source(name).name != "DEFAULT"}
         if chosen:  # settings the user asked for, which the table's fits must have
-            mismatch = resume_mismatch(fits.to_dict("records"), settings, model)
-            if mismatch and any(name in mismatch for name in chosen):
+            mismatch = resume_mismatch(fits.to_dict("records"), settings, model, keys=chosen)
+            if mismatch:
                 raise PointfaceError(f"{fits_path}: {mismatch}")
     else:
         pairs = person_frames(folder) if folder else None
@@ -1025,15 +1024,16 @@ def _other_scans(fits, folder) -> str | None:
     the same files."""
     from .dataset import person_frames
 
-    def key(path):
-        return str(Path(path).resolve())
+    def key(path):  # person/frame: the table may have been written from another directory
+        path = Path(path)
+        return path.parent.name, path.name
 
     wanted = {key(p) for _, p in person_frames(folder)}
     held = {key(p) for p in fits.scan.astype(str)}
     if held == wanted:
         return None
     return (f"it holds the fits of other scans than {folder}'s ({len(wanted & held)} of its "
-            f"{len(wanted)} scans are in it, {len(held - wanted)} rows are not its)")
+            f"{len(wanted)} person/frame scans are in it, {len(held - wanted)} rows are not its)")
 
 
 def main():

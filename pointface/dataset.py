@@ -111,7 +111,8 @@ def read_fit_table(path):
         if path.suffix.lower() == ".parquet":
             table = pd.read_parquet(path)
         else:  # text columns stay text ("007" is a person, not 7)
-            table = pd.read_csv(path, dtype={"scan": str, "person": str, "status": str, "reasons": str})
+            table = pd.read_csv(path, dtype={"scan": str, "person": str, "status": str, "reasons": str,
+                                             "method": str, "model_fingerprint": str})
     except FileNotFoundError:
         raise InputError(f"{path}: fit table not found") from None
     except ImportError:

@@ -159,10 +159,15 @@ def _read_image(path: Path) -> np.ndarray:
     except UnidentifiedImageError:
         raise InputError(f"{path}: not a readable image (neither PNG nor another format "
                          f"Pillow knows)") from None
-    except (OSError, SyntaxError, ValueError) as exc:
-        # ValueError: e.g. a text chunk beyond PIL's limit; OSError: a truncated or damaged file
-        reason = getattr(exc, "strerror", None) or str(exc) or exc.__class__.__name__
-        raise InputError(f"{path}: not a readable image (damaged or cut short: {reason})") from None
+    except OSError as exc:
+        if exc.errno is not None:  # the system refused: permissions, a device, ...
+            raise InputError(f"{path}: cannot read it ({exc.strerror})") from None
+        # PIL's own OSError: a truncated or damaged file
+        raise InputError(f"{path}: not a readable image (damaged or cut short: "
+                         f"{exc or exc.__class__.__name__})") from None
+    except (SyntaxError, ValueError) as exc:  # ValueError: e.g. a text chunk beyond PIL's limit
+        raise InputError(f"{path}: not a readable image (damaged or cut short: "
+                         f"{exc or exc.__class__.__name__})") from None
 
 
 def _read_npy(path: Path) -> np.ndarray:

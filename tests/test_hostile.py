@@ -114,22 +114,25 @@ def test_a_failed_write_names_the_output_it_was_for(tmp_path):
 
 def test_zero_components_are_refused_where_they_cannot_work_and_leave_no_gallery(tmp_path):
     """A search has no shape to search with 0 components, a coefficient gallery nothing to
-    compare: one line, exit 2, and a first enrolment that fails creates no gallery file. With
-    the identity surface 0 components (the pose alone) is a gallery like any other."""
+    compare: one line, exit 2, refused before a gallery file is created. With the identity
+    surface 0 components (the pose alone) is a gallery like any other."""
     scan = tmp_path / "scan.png"
     CliRunner().invoke(cli, ["synth", str(scan), "--seed", "2", "--coefficients", "0"])  # the mean face
     _refused(["fit", str(scan), "--method", "crs2", "--components", "0"], "must be >= 1")
+    _refused(["fit", str(scan), str(scan), "--method", "crs2", "--components", "0", "--table",
+              str(tmp_path / "t.csv")], "must be >= 1")  # before any scan is fitted
+    assert not (tmp_path / "t.csv").exists()
     db = tmp_path / "g.sqlite"
     _refused(["enrol", "alice", str(scan), "--db", str(db), "--components", "0",
               "--identity", "coefficients"], "at least 1")
     _refused(["enrol", "alice", str(scan), "--db", str(db), "--model", str(tmp_path / "none.npz")],
              "none.npz")
+    assert not db.exists()
     wall = tmp_path / "wall.npy"
     np.save(wall, np.full((480, 640), 800.0))
     runner = CliRunner()
     out = runner.invoke(cli, ["enrol", "alice", str(wall), "--db", str(db)])
-    assert out.exit_code == 3 and "no gallery created" in out.output, out.output
-    assert not db.exists()
+    assert out.exit_code == 3 and "the new gallery holds no one" in out.output, out.output
     out = runner.invoke(cli, ["enrol", "alice", str(scan), "--db", str(db), "--components", "0"])
     assert out.exit_code == 0, out.output
     out = runner.invoke(cli, ["identify", str(scan), "--db", str(db)])

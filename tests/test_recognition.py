@@ -1,6 +1,7 @@
 import json
 import sqlite3
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -399,7 +400,7 @@ def test_enrol_identify_cli_end_to_end(tmp_path):
     assert out.exit_code == 0 and (tmp_path / "fits.csv").read_text().startswith("person,")
 
 
-def test_evaluate_a_folder_of_real_people(tmp_path):
+def test_evaluate_a_folder_of_real_people(tmp_path, monkeypatch):
     """`pointface evaluate FOLDER` on real Kinect v2 frames: two people, six frames each."""
     import shutil
 
@@ -435,6 +436,16 @@ def test_evaluate_a_folder_of_real_people(tmp_path):
                         ([str(tmp_path / "one")], "other scans than")):
         out = runner.invoke(cli, ["evaluate", *asked, *table])
         assert out.exit_code == 2 and said in out.output and len(out.output.splitlines()) == 1, out.output
+    # a table written from another directory (relative scan paths) is the same folder's
+    import pandas as pd
+
+    relative = pd.read_csv(tmp_path / "fits.csv")
+    relative["scan"] = [str(Path(s).relative_to(tmp_path)) for s in relative.scan]
+    relative.to_csv(tmp_path / "relative.csv", index=False)
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    out = runner.invoke(cli, ["evaluate", "../people", "--enrolled", "3", "--fits", "../relative.csv", "--json"])
+    assert out.exit_code == 0, out.output
 
 
 def test_crafted_gallery_contents_are_one_line_errors_or_retrained(tmp_path):

@@ -15,7 +15,7 @@ from ..pose import Pose
 from .icp import coarse_align
 from .problem import FitProblem
 from .quality import STATUS_IMPLAUSIBLE, STATUS_NO_FACE, STATUS_OK, assess
-from .result import METHODS, FitOptions, FitResult
+from .result import FitOptions, FitResult
 
 RETRY_SCORE_MARGIN = 0.1  # later hypotheses are fitted only this close to the best one's score
 NOSE_CUE_WEIGHT = 0.1  # of the scan's nose candidate as a reference point (see fit_scan)
@@ -43,17 +43,7 @@ def fit_scan(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOp
              range_mm: float | None = None, localise_options: LocaliseOptions = LocaliseOptions(),
              progress=None) -> tuple[FitResult, DepthMap | None]:
     """`fit`, also returning the face region it fitted (None when no face was found)."""
-    if options.method not in METHODS:
-        raise InputError(f"method {options.method!r}: choose one of {', '.join(METHODS)}")
-    if options.components is None:  # the one default, shared with the CLI
-        from .result import default_components
-
-        options = replace(options, components=default_components(options.method))
-    if options.components < 0:
-        raise InputError(f"components must be >= 0, got {options.components}")
-    if options.components == 0 and options.method != "gauss-newton":
-        raise InputError(f"--method {options.method} searches shape coefficients: components "
-                         f"must be >= 1 (gauss-newton fits the pose alone with 0)")
+    options = options.resolved()  # the one default and check, shared with the CLI
     if options.expression is None:
         options = replace(options, expression=bool(model.n_expressions)
                           and options.method == "gauss-newton")

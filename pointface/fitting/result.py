@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from ..pose import Pose
 
@@ -52,6 +52,23 @@ class FitOptions:
     landmark_weight: float = 1.0
     prior_weight: float = 3.0
     seed: int = 0
+
+    def resolved(self) -> "FitOptions":
+        """These options checked, with `components` given (its default for the method when
+        None): what a fit, a table or a gallery records. InputError for a method or a component
+        count no fit can use (a search has no shape to search with 0 components)."""
+        from ..errors import InputError
+
+        if self.method not in METHODS:
+            raise InputError(f"method {self.method!r}: choose one of {', '.join(METHODS)}")
+        options = (self if self.components is not None
+                   else replace(self, components=default_components(self.method)))
+        if options.components < 0:
+            raise InputError(f"components must be >= 0, got {options.components}")
+        if options.components == 0 and options.method in SEARCH_METHODS:
+            raise InputError(f"--method {options.method} searches shape coefficients: components "
+                             f"must be >= 1 (gauss-newton fits the pose alone with 0)")
+        return options
 
 
 @dataclass(frozen=True)

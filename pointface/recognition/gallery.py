@@ -355,7 +355,8 @@ class Gallery:
     def enrol(self, person: str, fits: list, settings: dict) -> tuple[int, list]:
         """Store fits under `person`, all or nothing. `fits` is a list of (path, file sha256,
         FitResult); a file already stored for this person is skipped. Returns (added, duplicates).
-        Every fit must be ok and made with the gallery's settings (GalleryError otherwise)."""
+        Every fit must be ok and made with the gallery's settings, and no file may be stored
+        for another person already (GalleryError otherwise)."""
         from ..dataset import quality_weight
 
         if not person or not person.strip():

@@ -55,7 +55,7 @@ class Acquisition:
         near, far = self.near_mm, self.far_mm
         if near is None and far is None and isinstance(stored.get("band"), list):
             near, far = stored["band"]
-        options = FitOptions(method=method, components=components, seed=self.seed)
+        options = FitOptions(method=method, components=components, seed=self.seed).resolved()
         preprocessing = Preprocessing(near_mm=near, far_mm=far, roi=self.roi, median_px=self.median_px,
                                       depth_scale=self.depth_scale)
         band = "auto" if near is None and far is None else [near, far]
@@ -172,6 +172,28 @@ def _model_and_settings(gallery, acquisition):
     settings["model_fingerprint"] = model.fingerprint
     gallery.check_settings(settings)
     return model, model_path, options, preprocessing, settings, intrinsics
+
+
+class _GalleryNotCreated:
+    """What a gallery that does not exist yet would answer: no settings, the default identity."""
+
+    def settings(self) -> dict:
+        return {}
+
+    def identity(self) -> str:
+        from .identity import DEFAULT_IDENTITY
+
+        return DEFAULT_IDENTITY
+
+    def check_settings(self, settings: dict) -> None:
+        return None
+
+
+def check_first_enrolment(acquisition: Acquisition = Acquisition()) -> None:
+    """Raise what an enrolment with `acquisition` into a gallery not created yet would raise
+    before fitting (a model that does not load, settings no gallery takes), so that a caller can
+    refuse it before creating the file."""
+    _model_and_settings(_GalleryNotCreated(), acquisition)
 
 
 def enrol_files(gallery: Gallery, person: str, paths, acquisition: Acquisition = Acquisition(), *,
