@@ -181,6 +181,11 @@ def fit_to_table(paths, table, model_path="default", options=None, *, intrinsics
         journal.close()
     order = {str(p): i for i, p in enumerate(paths)}
     rows = sorted(finished.values(), key=lambda r: order.get(str(r["scan"]), len(order)))
+    if rows and all(r.get("status") == "error" for r in rows) and not table.exists():
+        # bad input only: no table (as one unreadable scan writes no JSON)
+        journal_path(table).unlink(missing_ok=True)
+        raise InputError(f"{table}: not written: none of the {len(rows)} scans could be read "
+                         f"(the first: {rows[0]['reasons']})")
     frame = pd.DataFrame(rows)
     write_fit_table(frame, table)
     journal_path(table).unlink(missing_ok=True)

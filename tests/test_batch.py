@@ -91,6 +91,11 @@ def test_many_scans_without_a_table_and_the_exit_codes(people, tmp_path):
     assert out.exit_code == 0 and out.output.count(": ok: RMSE") == 2
     out = runner.invoke(cli, ["fit", str(people / "bob" / "broken.png"), str(tmp_path / "missing.png")])
     assert out.exit_code == 2
+    table = tmp_path / "bad.csv"  # nothing readable: bad input, no table and no journal left
+    out = runner.invoke(cli, ["fit", str(people / "bob" / "broken.png"), str(tmp_path / "missing.png"),
+                              "--table", str(table)])
+    assert out.exit_code == 2 and "none of the 2 scans could be read" in out.output, out.output
+    assert "broken.png" in out.output and not table.exists() and not journal_path(table).exists()
     out = runner.invoke(cli, ["fit", str(people), "--json", str(tmp_path / "x.json")])
     assert out.exit_code == 2 and "many scans go into --table" in out.output
     out = runner.invoke(cli, ["fit", str(people), "--table", str(tmp_path / "t.xlsx")])
