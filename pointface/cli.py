@@ -935,7 +935,7 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
       pointface evaluate --people 9 --scans 12
       pointface evaluate --model ICT-FaceKit/FaceXModel --hair-mm 8 --csv eval
     """
-    from .dataset import fit_dataset, person_frames, read_fit_table
+    from .dataset import fit_dataset, person_frames, read_fit_table, scans_unlike_folder
     from .evaluation import enrollable_rows, fit_people, open_set_protocol, other_models
 
     from .outputs import FIGURE, TABLE, OutputPlan
@@ -957,7 +957,7 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
             raise PointfaceError(f"{fits_path}: fitted with another model ({', '.join(sorted(others))}) "
                                  f"than {model_path or 'default'} ({model.fingerprint}); pass its --model")
         if folder is not None:
-            unlike = _other_scans(fits, folder)
+            unlike = scans_unlike_folder(fits, folder)
             if unlike:
                 raise PointfaceError(f"{fits_path}: {unlike}: name another --fits to fit {folder}")
         chosen = {name for name in ("method", "components")
@@ -1017,23 +1017,6 @@ def _skipped(path, reason: str) -> None:
     """The line for a scan that could not be read (the reason may name the file already)."""
     said = reason if str(reason).startswith(f"{path}:") else f"{path}: {reason}"
     click.echo(f"pointface: skipped {said}", err=True)
-
-
-def _other_scans(fits, folder) -> str | None:
-    """How a fit table's scans differ from FOLDER's person/frame scans, or None when they are
-    the same files."""
-    from .dataset import person_frames
-
-    def key(path):  # person/frame: the table may have been written from another directory
-        path = Path(path)
-        return path.parent.name, path.name
-
-    wanted = {key(p) for _, p in person_frames(folder)}
-    held = {key(p) for p in fits.scan.astype(str)}
-    if held == wanted:
-        return None
-    return (f"it holds the fits of other scans than {folder}'s ({len(wanted & held)} of its "
-            f"{len(wanted)} person/frame scans are in it, {len(held - wanted)} rows are not its)")
 
 
 def main():

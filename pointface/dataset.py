@@ -38,6 +38,23 @@ def person_frames(folder) -> list[tuple[str, Path]]:
     return out
 
 
+def scans_unlike_folder(fits, folder) -> str | None:
+    """How a fit table's scans differ from `folder`'s person/frame scans (`person_frames`),
+    said in one phrase, or None when they are the same: a table kept for reruns must be of
+    the folder it is evaluated for."""
+
+    def key(path):  # person/frame: the table may have been written from another directory
+        path = Path(path)
+        return path.parent.name, path.name
+
+    wanted = {key(p) for _, p in person_frames(folder)}
+    held = {key(p) for p in fits.scan.astype(str)}
+    if held == wanted:
+        return None
+    return (f"it holds the fits of other scans than {folder}'s ({len(wanted & held)} of its "
+            f"{len(wanted)} person/frame scans are in it, {len(held - wanted)} rows are not its)")
+
+
 def quality_weight(result) -> float:
     """How much a fit counts in recognition, in (0, 1]: the share of the face's vertices that
     met the scan within the inlier distance, times a factor falling with the robust residual
