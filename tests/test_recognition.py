@@ -174,6 +174,19 @@ def test_gallery_transactions_duplicates_and_settings_checks(tmp_path):
         g.remove("alice")
 
 
+def test_a_file_held_by_two_people_in_an_older_gallery_is_still_a_duplicate_for_either(tmp_path):
+    """Galleries from before the same-file refusal may hold one file under two people:
+    enrolling it again for either is a duplicate, not an error; for a third person, refused."""
+    g = Gallery(tmp_path / "g.sqlite")
+    g.enrol("alice", [("a.png", "h1", _result([1, 2, 3]))], SETTINGS)
+    g.enrol("bob", [("b.png", "h2", _result([3, 2, 1]))], SETTINGS)
+    g.db.execute("UPDATE scans SET sha256 = 'h1' WHERE path = 'b.png'")  # as an older one could
+    assert g.enrol("bob", [("b.png", "h1", _result([3, 2, 1]))], SETTINGS) == (0, ["b.png"])
+    assert g.enrol("alice", [("a.png", "h1", _result([1, 2, 3]))], SETTINGS) == (0, ["a.png"])
+    with pytest.raises(GalleryError, match="the same file is enrolled for alice, bob"):
+        g.enrol("carol", [("c.png", "h1", _result([0, 1, 0]))], SETTINGS)
+
+
 def test_an_ok_fit_too_noisy_to_enrol_is_refused_and_the_limit_grows_with_range(tmp_path):
     """A first choice may pass at up to 3.0 mm (quality.py) and be identified; enrolment takes
     2.5 mm, times the noise factor of the fit's range."""

@@ -375,7 +375,8 @@ class Gallery:
                 self.check_settings(settings)
                 for path, sha, result in fits:
                     problem = _unfit_reason(result, settings)
-                    others = [name for name in self.people_with_scan(sha) if name != person]
+                    holders = self.people_with_scan(sha)
+                    others = [] if person in holders else holders  # stored already: a duplicate
                     if others:  # one frame standing for two people would make them look alike
                         problem = f"the same file is enrolled for {', '.join(map(printable, others))}"
                     if problem:
