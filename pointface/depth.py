@@ -159,13 +159,11 @@ def _read_image(path: Path) -> np.ndarray:
     except UnidentifiedImageError:
         raise InputError(f"{path}: not a readable image (neither PNG nor another format "
                          f"Pillow knows)") from None
-    except OSError as exc:
-        if exc.errno is not None:  # the system refused: permissions, a device, ...
+    except (OSError, SyntaxError, ValueError) as exc:
+        if isinstance(exc, OSError) and exc.errno is not None:  # the system refused: permissions
             raise InputError(f"{path}: cannot read it ({exc.strerror})") from None
-        # PIL's own OSError: a truncated or damaged file
-        raise InputError(f"{path}: not a readable image (damaged or cut short: "
-                         f"{exc or exc.__class__.__name__})") from None
-    except (SyntaxError, ValueError) as exc:  # ValueError: e.g. a text chunk beyond PIL's limit
+        # PIL's own OSError for a truncated or damaged file; ValueError: e.g. a text chunk
+        # beyond PIL's limit
         raise InputError(f"{path}: not a readable image (damaged or cut short: "
                          f"{exc or exc.__class__.__name__})") from None
 
