@@ -120,16 +120,17 @@ def local_pool(workers: int):
 
     import multiprocessing
 
-    from .threads import worker_defaults
+    from .threads import thread_settings, worker_defaults
 
     # Not fork: a child forked from a process whose OpenMP/Open3D threads are running can
     # deadlock (seen with open3d 0.18); forkserver children start from a clean process.
     method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
     # One thread per worker, like Dask's: two workers with two OpenMP threads each on two cores
     # fought over them (1.15-1.39x instead of up to 2x). Set in each worker before its first job
-    # imports numpy or Open3D (a forkserver's children inherit the server's environment, not ours).
+    # imports numpy or Open3D, from our variables as they are now: a forkserver's children
+    # inherit the server's environment, which is ours of when the process's first pool started.
     return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context(method),
-                               initializer=worker_defaults)
+                               initializer=worker_defaults, initargs=(thread_settings(),))
 
 
 @contextmanager

@@ -108,7 +108,20 @@ def verification_threads() -> int:
     return threads or _cores()
 
 
-def worker_defaults() -> None:
-    """A worker process's settings (a pool's initializer): one thread of everything."""
+def thread_settings() -> dict:
+    """This process's values of the thread variables (those it set), for `worker_defaults`."""
+    return {name: os.environ[name] for name in (*VARIABLES, VERIFICATION_THREADS_VARIABLE)
+            if name in os.environ}
+
+
+def worker_defaults(settings: dict | None = None) -> None:
+    """A worker process's settings (a pool's initializer): the parent's thread variables
+    (`thread_settings`), then one thread of everything not set. Passed explicitly because a
+    forkserver's children inherit the server's environment, which is the parent's of the time the
+    server started (the first pool of the process), not of now."""
+    if settings is not None:
+        for name in (*VARIABLES, VERIFICATION_THREADS_VARIABLE):
+            os.environ.pop(name, None)
+        os.environ.update(settings)
     single_threaded_defaults()
     os.environ.setdefault(VERIFICATION_THREADS_VARIABLE, "1")

@@ -187,11 +187,17 @@ def test_local_workers_get_one_thread_unless_the_user_chose(monkeypatch):
     frames keep the cores busy); a value the user set wins."""
     from pointface.pipeline import local_pool
 
-    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
-    monkeypatch.delenv("POINTFACE_THREADS", raising=False)
-    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "3")
     import os
 
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.delenv("POINTFACE_THREADS", raising=False)
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")
+    # A pool started before the user's setting changed: a forkserver started then serves every
+    # later pool's workers its environment of that time (this test failed when another test's
+    # pool had run first).
+    with local_pool(1) as pool:
+        pool.submit(os.getpid).result()
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "3")
     # os.getenv itself, not a helper from this module: importing the tests (and through them
     # pointface.cli) in the worker would set the variable there by itself.
     with local_pool(2) as pool:
