@@ -452,11 +452,14 @@ MAX_SYNTH_SIGMA = 10.0  # beyond this a "face" is not one (and 1e308 overflows t
               help="Shape coefficients in sigmas (the rest are 0) instead of a random face.")
 @click.option("--hair-mm", type=click.FloatRange(0, 60), default=0.0, show_default=True,
               help="Hair over the forehead and crown, this thick.")
+@click.option("--smile-mm", type=click.FloatRange(0, 15), default=0.0, show_default=True,
+              help="A smile: the mouth corners drawn up, out and back this far (no model here "
+                   "has a blendshape for it, so a fit meets a mouth it cannot follow).")
 @click.option("--clean", is_flag=True, help="No noise, quantisation or holes (the true depth).")
 @click.option("--intrinsics", metavar="SPEC", default=None,
               help="Camera (default kinect-v1); anything else is written as OUTPUT's sidecar "
                    "<name>.intrinsics.json so that fit picks it up.")
-def synth(output, model_path, seed, coefficients, hair_mm, clean, intrinsics):
+def synth(output, model_path, seed, coefficients, hair_mm, smile_mm, clean, intrinsics):
     """Simulate a Kinect v1 scan of a random (or given) face in a random pose.
 
     Writes OUTPUT as a 16-bit PNG (mm, 0 = no data) and <name>.truth.json beside it with the
@@ -468,6 +471,7 @@ def synth(output, model_path, seed, coefficients, hair_mm, clean, intrinsics):
     Examples:
       pointface synth out.png --seed 7
       pointface synth hairy.png --seed 3 --hair-mm 10
+      pointface synth smiling.png --seed 3 --smile-mm 6
       pointface synth known.png --coefficients 2,-1,0.5 --clean
     """
     import numpy as np
@@ -506,7 +510,7 @@ def synth(output, model_path, seed, coefficients, hair_mm, clean, intrinsics):
         alpha[:len(given)] = given
     sensor = SensorModel(noise=not clean, quantise=not clean, holes=not clean)
     scan, truth = synthesize(model, rng=np.random.default_rng(seed), coefficients=alpha,
-                             intrinsics=k, hair_mm=hair_mm, sensor=sensor)
+                             intrinsics=k, hair_mm=hair_mm, sensor=sensor, smile_mm=smile_mm)
     truth["seed"] = seed
     with outputs:
         Image.fromarray(scan).save(outputs["output"])

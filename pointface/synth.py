@@ -155,13 +155,14 @@ def random_scene(rng: np.random.Generator, camera: str = "kinect-v1") -> Scene:
 def synthesize(model: MorphableModel, *, rng: np.random.Generator, coefficients=None,
                expression=None, pose: Pose | None = None, intrinsics: Intrinsics = KINECT_V1,
                hair_mm: float = 0.0, sensor: SensorModel = SensorModel(),
-               scene: Scene | None = None) -> tuple[np.ndarray, dict]:
+               scene: Scene | None = None, smile_mm: float = 0.0) -> tuple[np.ndarray, dict]:
     """Simulate one scan. Returns the depth image (H, W) uint16 mm (0 = no data) and the truth.
 
     coefficients : shape coefficients in sigmas (default: every component drawn from N(0, 1),
         clipped to +-3); pose : default `random_pose`; hair_mm : thickness of hair over the
         forehead and crown (0 = none); scene : what surrounds the face (None: the head alone, the
-        original simulator, draw for draw).
+        original simulator, draw for draw); smile_mm : how far `smile_offsets` draws the mouth
+        corners (0 = not at all): an expression no model here can make.
     The truth has the model, coefficients, pose, intrinsics, the landmarks' pixels
     (`landmarks_px`, name -> [u, v]) and the camera-frame nose tip (`nose_tip_mm`); with a scene
     also its fields (`scene`) and what was drawn for it (`scene_draws`).
@@ -170,6 +171,8 @@ def synthesize(model: MorphableModel, *, rng: np.random.Generator, coefficients=
         coefficients = np.clip(rng.standard_normal(model.n_components), -3, 3)
     coefficients = np.asarray(coefficients, dtype=np.float64)
     shape = model.instance(coefficients, expression)
+    if smile_mm:
+        shape = shape + smile_offsets(model, shape, smile_mm)
     if pose is None:
         pose = random_pose(model, shape, intrinsics, rng)
     height, width = intrinsics.height or 480, intrinsics.width or 640
@@ -209,6 +212,7 @@ def synthesize(model: MorphableModel, *, rng: np.random.Generator, coefficients=
         "pose": pose.to_dict(),
         "intrinsics": intrinsics.to_dict(),
         "hair_mm": float(hair_mm),
+        "smile_mm": float(smile_mm),
         "sensor": sensor.__dict__,
         "landmarks_px": landmarks_px,
         "nose_tip_mm": [float(x) for x in cam[model.nose_tip]],
@@ -248,6 +252,28 @@ def synthesize_non_face(kind: str, *, rng: np.random.Generator, intrinsics: Intr
 
 
 # ---- the original simulator's pieces ------------------------------------------------------------
+
+def smile_offsets(model: MorphableModel, shape: np.ndarray, amount_mm: float) -> np.ndarray:
+    """Offsets (n, 3) mm of a smile: each mouth corner drawn up, out and back by amount_mm (the
+    skin within about 15 mm following), the cheek above it pushed forward by a third of that.
+    Real faces smile in nearly every expression cycle (kinect2-faces); the models here cannot
+    (ICT-FaceKit's subset has jawOpen and blinks), so the fit meets a lower face it cannot follow."""
+    face = _face_anchors(model, shape)
+    nose = face.points["nose_tip"]
+    offsets = np.zeros_like(shape)
+    for name in ("mouth_right", "mouth_left"):
+        corner = face.points[name]
+        side = np.sign(corner[0] - nose[0]) or 1.0
+        pull = np.array([0.6 * side, 0.6, -0.5])
+        offsets += (amount_mm * np.exp(-np.sum((shape - corner) ** 2, axis=1) / (2 * 15.0 ** 2))[:, None]
+                    * pull / np.linalg.norm(pull))
+        cheek = corner + np.array([12.0 * side, 22.0, 0.0])
+        offsets[:, 2] += amount_mm / 3 * np.exp(-np.sum((shape[:, :2] - cheek[:2]) ** 2, axis=1)
+                                                / (2 * 18.0 ** 2))
+    # Only the face's front: the back of the head, at the same x and y, stays where it is.
+    offsets[shape[:, 2] < nose[2] - 80.0] = 0.0
+    return offsets
+
 
 def _hair_offsets(model: MorphableModel, shape: np.ndarray, hair_mm: float) -> np.ndarray:
     """Per-vertex thickness (n,) mm of hair over the forehead and crown, above a hairline 50 mm

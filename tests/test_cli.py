@@ -77,6 +77,21 @@ def test_fit_reports_hair_left_out(runner, tmp_path):
     assert json.loads((tmp_path / "fit.json").read_text())["convergence"]["occluded_pixels"] > 500
 
 
+def test_a_smiling_synthetic_face_is_still_fitted(runner, tmp_path):
+    """synth --smile-mm draws a mouth the model cannot make: the scan differs from the same seed's
+    neutral one at the mouth, the truth says so, and fit still finds and fits the face."""
+    from PIL import Image
+
+    neutral, smiling = tmp_path / "neutral.png", tmp_path / "smiling.png"
+    assert runner.invoke(cli, ["synth", str(neutral), "--seed", "3"]).exit_code == 0
+    assert runner.invoke(cli, ["synth", str(smiling), "--seed", "3", "--smile-mm", "8"]).exit_code == 0
+    diff = np.abs(np.asarray(Image.open(smiling), float) - np.asarray(Image.open(neutral), float))
+    assert (diff > 3).sum() > 100
+    assert json.loads((tmp_path / "smiling.truth.json").read_text())["smile_mm"] == 8.0
+    out = runner.invoke(cli, ["fit", str(smiling)])
+    assert out.exit_code == 0, out.output
+
+
 @pytest.mark.parametrize("make, message", [
     (lambda p: None, "file not found"),
     (lambda p: write_png(p, np.zeros((480, 640), np.uint8)), "8-bit"),

@@ -285,3 +285,26 @@ def test_non_face_kinect_v2_and_bad_kind():
     assert image.shape == (424, 512) and (image > 0).mean() > 0.5
     with pytest.raises(ValueError):
         synthesize_non_face("face", rng=np.random.default_rng(0))
+
+
+def test_a_smile_moves_the_mouth_corners_and_leaves_the_eyes(procedural_model):
+    """synth.smile_offsets, the expression no model here can make: each mouth corner drawn up and
+    outward by about the amount, nothing above the eyes moved; synthesize records it."""
+    from pointface.synth import smile_offsets
+
+    m = procedural_model
+    offsets = smile_offsets(m, m.mean, 8.0)
+    for name, side in (("mouth_right", -1), ("mouth_left", 1)):
+        corner = offsets[m.landmarks[name]]
+        assert corner[1] > 3.0 and side * corner[0] > 3.0 and np.linalg.norm(corner) > 6.0
+    eye_y = np.mean([m.mean[m.landmarks[k], 1] for k in m.landmarks if k.startswith("eye")])
+    assert np.abs(offsets[m.mean[:, 1] > eye_y]).max() < 0.05
+    assert np.linalg.norm(offsets[m.nose_tip]) < 0.1 * 8.0  # the cheeks rise beside it
+
+    bare, truth = scan(m)
+    smiling, smile_truth = synthesize(m, rng=np.random.default_rng(0), coefficients=np.zeros(0),
+                                      pose=frontal(m), intrinsics=KINECT_V1, sensor=CLEAN, smile_mm=8.0)
+    changed = np.abs(smiling.astype(float) - bare) > 1.5  # whole mm: a rounding flips by 1
+    eye_v = np.mean([truth["landmarks_px"][k][1] for k in truth["landmarks_px"] if k.startswith("eye")])
+    assert changed.sum() > 100 and np.nonzero(changed)[0].min() > eye_v
+    assert smile_truth["smile_mm"] == 8.0 and truth["smile_mm"] == 0.0
