@@ -9,8 +9,10 @@ face after rigid alignment (evaluation.shape_rmse). Out of span: ICT faces drawn
 identity modes fitted with the first 10 (the fitted model leaves 10 out), against ICT faces
 drawn from the first 10 only, fitted the same way (in span); both measured by surface distance:
 the RMS distance (mm) from the true inner face's vertices (camera frame) to the fitted mesh.
-Also the procedural model's heads fitted with ICT (another head geometry altogether). Non-faces: walls, balls, torsos without a
-head, empty rooms; every one must be refused.
+Also the procedural model's heads fitted with ICT (another head geometry altogether), and ICT
+faces with expressions (jawOpen and blinks, which the fit has, and a smile, which no model here
+has) beside the same frames without. Non-faces: walls, balls, torsos without a head, empty
+rooms; every one must be refused.
 """
 from __future__ import annotations
 
@@ -70,9 +72,30 @@ def _rms_to_mesh(points, vertices, model) -> float:
     return float(np.sqrt(np.mean(d ** 2)))
 
 
-def frame(truth_model, seed, yaw_limit=60.0, modes=None, nose_depth_mm=(500.0, 1500.0)):
+def expression_draws(model, seed):
+    """What a face of `seed` expresses, from a stream of its own (the frame's other draws stay
+    the same): the model's jawOpen (0.2-0.8) and blinks (0.5-1) where it has them, each with
+    probability 0.4 and 0.2, and a smile no model here can make (3-9 mm, `synth.smile_offsets`)
+    with probability 0.5. Returns (expression coefficients or None, smile mm, label)."""
+    rng = np.random.default_rng([seed, 7])
+    jaw, blink, smile = rng.random(3) < (0.4, 0.2, 0.5)
+    amounts = rng.uniform((0.2, 0.5, 3.0), (0.8, 1.0, 9.0))
+    names = list(model.expression_names)
+    expression = np.zeros(len(names)) if names else None
+    for name, on, value in (("jawOpen", jaw, amounts[0]), ("eyeBlink_L", blink, amounts[1]),
+                            ("eyeBlink_R", blink, amounts[1])):
+        if on and name in names:
+            expression[names.index(name)] = value
+    label = "+".join(w for w, on in (("jaw open", jaw and "jawOpen" in names), ("blink", blink and
+                                     "eyeBlink_L" in names), ("smile", smile)) if on) or "neutral"
+    return expression, float(amounts[2]) if smile else 0.0, label
+
+
+def frame(truth_model, seed, yaw_limit=60.0, modes=None, nose_depth_mm=(500.0, 1500.0),
+          expressions=False):
     """A hard frame of a random face of truth_model (only its first `modes` components when
-    given), its nose tip at a depth drawn from `nose_depth_mm`."""
+    given), its nose tip at a depth drawn from `nose_depth_mm`; with `expressions` the face
+    also expresses what `expression_draws` gives."""
     rng = np.random.default_rng(seed)
     camera = "kinect-v2" if seed % 2 else "kinect-v1"
     k = CAMERAS[camera]
@@ -83,8 +106,10 @@ def frame(truth_model, seed, yaw_limit=60.0, modes=None, nose_depth_mm=(500.0, 1
     pose = random_pose(truth_model, shape, k, rng, nose_depth_mm=nose_depth_mm,
                        yaw_deg=(-yaw_limit, yaw_limit), pitch_deg=(-20.0, 20.0), roll_deg=(-15.0, 15.0))
     scene = random_scene(rng, camera)
+    expression, smile_mm, label = expression_draws(truth_model, seed) if expressions else (None, 0.0, "neutral")
     scan, truth = synthesize(truth_model, rng=rng, coefficients=alpha, pose=pose, intrinsics=k,
-                             scene=scene)
+                             scene=scene, expression=expression, smile_mm=smile_mm)
+    truth["expression_label"] = label
     return DepthMap(check_depth_map(scan), k, f"sim{seed}"), truth, camera, scene
 
 
@@ -100,6 +125,7 @@ def run_faces(truth_name, truth_model, fit_name, fit_model, n, seed0, components
                "yaw_abs_deg": abs(truth["pose"]["rotation_deg"][1]),
                "nose_depth_mm": truth.get("nose_tip_mm", [0, 0, np.nan])[2],
                "status": result.status, "fit_s": seconds, "reasons": "; ".join(result.reasons),
+               "expression": truth["expression_label"],
                "occluders": "+".join(n for n, on in (("fringe", scene.fringe_mm), ("beard", scene.beard_mm),
                                                       ("glasses", scene.glasses), ("hand", scene.hand)) if on)}
         row["nose_hidden"] = nose_hidden(depth, truth)
@@ -146,6 +172,20 @@ def occluder_table(table, yaw_limit=45.0):
         ok = t[m & (t.status == "ok")]
         rows.append({f"|yaw| <= {yaw_limit:g} deg": name, "scans": int(m.sum()), "ok": len(ok),
                      "median shape RMSE mm (ok)": round(float(ok.shape_rmse_mm.median()), 2) if len(ok) else ""})
+    return pd.DataFrame(rows)
+
+
+def expression_table(expressive, neutral):
+    """expressive and neutral: run_faces tables of the same frames with and without expressions."""
+    rows = []
+    for label, group in [("all", expressive)] + list(expressive.groupby("expression")):
+        twin = neutral.loc[group.index]
+        ok, twin_ok = group[group.status == "ok"], twin[twin.status == "ok"]
+        rows.append({"expression": label, "scans": len(group), "ok": len(ok),
+                     "median shape RMSE mm (ok)": round(float(ok.shape_rmse_mm.median()), 2) if len(ok) else "",
+                     "ok with RMSE > 3 mm": int((ok.shape_rmse_mm > 3).sum()),
+                     "without the expression: ok": len(twin_ok),
+                     "median shape RMSE mm": round(float(twin_ok.shape_rmse_mm.median()), 2) if len(twin_ok) else ""})
     return pd.DataFrame(rows)
 
 
@@ -230,6 +270,11 @@ def main():
         ranges.append({"nose at": f"{low / 1000:.2f}-{high / 1000:.2f} m", "scans": len(t), "ok": len(ok),
                        "median shape RMSE mm (ok)": round(float(ok.shape_rmse_mm.median()), 2) if len(ok) else "",
                        "ok with RMSE > 3 mm": int((ok.shape_rmse_mm > 3).sum())})
+    # Real faces change expression every few frames; the same frames with and without one.
+    expressive = run_faces("ICT", ict, "ICT", ict, n, 10000, yaw_limit=45.0, expressions=True)
+    neutral = run_faces("ICT", ict, "ICT", ict, n, 10000, yaw_limit=45.0)
+    expressive.to_csv(out / "hard_sim_expressions.csv", index=False)
+    neutral.to_csv(out / "hard_sim_expressions_neutral.csv", index=False)
     nonface = run_non_faces(load_model("default"), 2 if args.quick else 10)
     nonface.to_csv(out / "hard_sim_non_faces.csv", index=False)
     nf = nonface.groupby("kind").agg(frames=("status", "size"),
@@ -258,6 +303,11 @@ def main():
             "surface; no fit with those modes can be expected below it."
             + "\n\n### ICT faces nearer and farther than that (yaw to +-30 deg)\n\n"
             + markdown_table(pd.DataFrame(ranges))
+            + "\n\n### ICT faces with expressions (yaw to +-45 deg), and the same frames without\n\n"
+            "The fitted model has jawOpen and the blinks; the smile (3-9 mm at the mouth corners, "
+            "`synth.smile_offsets`) is beyond it, as real smiles are. Shape RMSE of the fitted "
+            "identity (the expression fitted and left out):\n\n"
+            + markdown_table(expression_table(expressive, neutral))
             + "\n\n### Frames without a face (the packaged default model)\n\n" + markdown_table(nf) + "\n")
     print(text)
     write_section("hard-sim", text)
