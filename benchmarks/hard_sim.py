@@ -306,7 +306,10 @@ def main():
             + "\n\n### ICT faces with expressions (yaw to +-45 deg), and the same frames without\n\n"
             "The fitted model has jawOpen and the blinks; the smile (3-9 mm at the mouth corners, "
             "`synth.smile_offsets`) is beyond it, as real smiles are. Shape RMSE of the fitted "
-            "identity (the expression fitted and left out):\n\n"
+            "identity (the expression fitted and left out). \"Without\": the same draws (face, "
+            "pose, scene, noise) with no expression; the torso, beard and hand are placed from the "
+            "expressed face, so a wide-open jaw moves them by up to about 18 mm; the medians are "
+            "over each run's own ok fits:\n\n"
             + markdown_table(expression_table(expressive, neutral))
             + "\n\n### Frames without a face (the packaged default model)\n\n" + markdown_table(nf) + "\n")
     print(text)

@@ -171,10 +171,10 @@ def synthesize(model: MorphableModel, *, rng: np.random.Generator, coefficients=
         coefficients = np.clip(rng.standard_normal(model.n_components), -3, 3)
     coefficients = np.asarray(coefficients, dtype=np.float64)
     shape = model.instance(coefficients, expression)
+    if pose is None:  # placed by the face without the smile: a smile does not move the head
+        pose = random_pose(model, shape, intrinsics, rng)
     if smile_mm:
         shape = shape + smile_offsets(model, shape, smile_mm)
-    if pose is None:
-        pose = random_pose(model, shape, intrinsics, rng)
     height, width = intrinsics.height or 480, intrinsics.width or 640
     cam = pose.apply(shape)
     u, v = pixel_grid(intrinsics, (height, width))
@@ -254,7 +254,7 @@ def synthesize_non_face(kind: str, *, rng: np.random.Generator, intrinsics: Intr
 # ---- the original simulator's pieces ------------------------------------------------------------
 
 def smile_offsets(model: MorphableModel, shape: np.ndarray, amount_mm: float) -> np.ndarray:
-    """Offsets (n, 3) mm of a smile: each mouth corner drawn up, out and back by amount_mm (the
+    """Offsets (n, 3) mm of a smile: each mouth corner drawn up, out and back by about amount_mm (the
     skin within about 15 mm following), the cheek above it pushed forward by a third of that.
     Real faces smile in nearly every expression cycle (kinect2-faces); the models here cannot
     (ICT-FaceKit's subset has jawOpen and blinks), so the fit meets a lower face it cannot follow."""

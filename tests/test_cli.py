@@ -83,11 +83,16 @@ def test_a_smiling_synthetic_face_is_still_fitted(runner, tmp_path):
     from PIL import Image
 
     neutral, smiling = tmp_path / "neutral.png", tmp_path / "smiling.png"
-    assert runner.invoke(cli, ["synth", str(neutral), "--seed", "3"]).exit_code == 0
-    assert runner.invoke(cli, ["synth", str(smiling), "--seed", "3", "--smile-mm", "8"]).exit_code == 0
+    for path, extra in ((neutral, []), (smiling, ["--smile-mm", "8"])):
+        assert runner.invoke(cli, ["synth", str(path), "--seed", "3", "--clean", *extra]).exit_code == 0
     diff = np.abs(np.asarray(Image.open(smiling), float) - np.asarray(Image.open(neutral), float))
-    assert (diff > 3).sum() > 100
-    assert json.loads((tmp_path / "smiling.truth.json").read_text())["smile_mm"] == 8.0
+    truth = json.loads((tmp_path / "smiling.truth.json").read_text())
+    assert truth["smile_mm"] == 8.0
+    rows = np.nonzero(diff > 1.5)[0]  # whole mm: a rounding flips by 1
+    eyes_v = min(v for name, (u, v) in truth["landmarks_px"].items() if name.startswith("eye"))
+    assert len(rows) > 100 and rows.min() > eyes_v - 10  # the same head, nothing above the eyes moved
+    for path, extra in ((smiling, ["--smile-mm", "8"]),):  # and with the sensor's noise
+        assert runner.invoke(cli, ["synth", str(path), "--seed", "3", *extra]).exit_code == 0
     out = runner.invoke(cli, ["fit", str(smiling)])
     assert out.exit_code == 0, out.output
 
