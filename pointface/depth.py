@@ -11,6 +11,7 @@ import numpy as np
 
 from .camera import Intrinsics, backproject
 from .errors import InputError
+from .open3d_module import open3d
 
 MIN_VALID_PIXELS = 100
 # Float depth whose valid values all lie below this is taken to be in metres (a face at 20 mm is
@@ -45,7 +46,7 @@ class DepthMap:
 
     def to_open3d(self):
         """The valid pixels as an Open3D PointCloud (camera frame, mm)."""
-        import open3d as o3d
+        o3d = open3d()
 
         return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.points()))
 

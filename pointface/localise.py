@@ -35,6 +35,7 @@ import numpy as np
 
 from .camera import backproject
 from .depth import MIN_VALID_PIXELS, DepthMap
+from .open3d_module import open3d
 from .pose import MODEL_TO_CAMERA, Pose, rotation_matrix
 from .threads import one_open3d_thread, verification_threads
 
@@ -445,7 +446,7 @@ class _Verifier:
         visible vertices within TIGHT_INLIER_MM of the scan, less the shares in free space and
         off the scan (a real face's visible vertices all land on depth), plus PROMINENCE_WEIGHT
         for a candidate that stands out like a nose."""
-        import open3d as o3d
+        o3d = open3d()
 
         tip, target = self._target(u, v)
         if target is None:

@@ -15,6 +15,7 @@ import numpy as np
 
 from .camera import KINECT_V1, Intrinsics, project
 from .errors import InputError
+from .open3d_module import open3d
 
 CLOUD_SUFFIXES = (".pcd", ".ply")
 METRES_IF_BELOW = 20.0  # a median depth below this is in metres (no sensor sees faces at 20 mm)
@@ -39,7 +40,7 @@ def pcd_size(path: Path) -> tuple[int, int] | None:
 
 def read_cloud(path) -> tuple[np.ndarray, tuple[int, int] | None]:
     """Points (n, 3) as stored (NaN kept) and the organised (width, height), or None."""
-    import open3d as o3d
+    o3d = open3d()
 
     path = Path(path)
     try:
@@ -113,7 +114,7 @@ def cloud_intrinsics(path) -> Intrinsics | None:
 def from_open3d(geometry, intrinsics: Intrinsics | None = None):
     """A DepthMap from an Open3D PointCloud (camera frame, m or mm) or RGBDImage (its depth,
     m as Open3D stores it after create_from_color_and_depth, or raw mm)."""
-    import open3d as o3d
+    o3d = open3d()
 
     from .depth import DepthMap, check_depth_map
 

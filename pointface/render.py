@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from .camera import Intrinsics, pixel_rays
+from .open3d_module import open3d
 
 
 def pixel_grid(intrinsics: Intrinsics, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -14,7 +15,7 @@ def pixel_grid(intrinsics: Intrinsics, shape: tuple[int, int]) -> tuple[np.ndarr
 
 def mesh_scene(vertices_mm: np.ndarray, triangles: np.ndarray):
     """An Open3D RaycastingScene of one mesh: build it once to cast several sets of rays."""
-    import open3d as o3d
+    o3d = open3d()
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices_mm, dtype=np.float32)),
@@ -24,7 +25,7 @@ def mesh_scene(vertices_mm: np.ndarray, triangles: np.ndarray):
 
 def camera_rays(directions: np.ndarray):
     """Open3D rays from the camera centre along (n, 3) directions."""
-    import open3d as o3d
+    o3d = open3d()
 
     return o3d.core.Tensor(np.concatenate([np.zeros_like(directions), directions], axis=1)
                            .astype(np.float32))

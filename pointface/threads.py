@@ -33,6 +33,8 @@ import os
 import threading
 from contextlib import contextmanager
 
+from .open3d_module import open3d
+
 VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
@@ -66,7 +68,7 @@ def one_open3d_thread():
     its registration on OpenMP threads instead, which OMP_NUM_THREADS=1 limits (the CLI sets it:
     `single_threaded_defaults`)."""
     global _holders, _limit_before
-    import open3d as o3d
+    o3d = open3d()
 
     limit = getattr(o3d.utility, "set_max_threads", None)
     if limit is None:

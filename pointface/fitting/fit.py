@@ -11,6 +11,7 @@ from ..errors import InputError
 from ..localise import LocaliseOptions, face_nose_candidates, localise, nose_near
 from ..models import MorphableModel
 from ..models.base import NOSE_ANCHOR
+from ..open3d_module import open3d
 from ..pose import Pose
 from .icp import coarse_align
 from .problem import FitProblem
@@ -51,7 +52,7 @@ def fit_scan(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOp
         raise InputError(f"{model.source}: this model has no expression components")
     if options.method != "gauss-newton" and options.expression:
         raise InputError("--expression needs --method gauss-newton")
-    import open3d  # noqa: F401  (imported before the clock starts: fit_s is the fit alone)
+    open3d()  # imported before the clock starts: fit_s is the fit alone
 
     start = time.perf_counter()
     attempts, frontal = [], None
@@ -187,7 +188,7 @@ def fitted_mesh(result: FitResult, model: MorphableModel) -> tuple[np.ndarray, n
 def fitted_triangle_mesh(result: FitResult, model: MorphableModel):
     """The fitted instance as an Open3D TriangleMesh (camera frame, mm, with vertex normals),
     ready for o3d.visualization.draw_geometries or registration against the scan's cloud."""
-    import open3d as o3d
+    o3d = open3d()
 
     vertices, triangles = fitted_mesh(result, model)
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices),

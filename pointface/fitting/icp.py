@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..open3d_module import open3d
 from ..pose import MODEL_TO_CAMERA, Pose
 from ..threads import one_open3d_thread
 from .problem import FitProblem
@@ -20,7 +21,7 @@ ICP_VERTEX_STRIDE = 4
 def coarse_align(problem: FitProblem, start: Pose) -> tuple[Pose, dict]:
     """Rigid point-to-plane ICP of the mean face's crop onto the scan's point cloud, from the
     localiser's hypothesis `start` (see localise.py)."""
-    import open3d as o3d
+    o3d = open3d()
 
     # The scan's normals come from its pixel grid (no k-NN search), facing the camera already.
     points, normals = problem.surface.point_cloud()

@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import ModelError
+from ..open3d_module import open3d
 from ..threads import one_open3d_thread
 
 FACE_EXTENT_MM = (100.0, 450.0)
@@ -105,7 +106,7 @@ def transfer_landmarks(mean: np.ndarray, nose_tip: int) -> dict:
     labelled landmarks) is put nose tip on nose tip, aligned to this mean face by Open3D ICP with
     scale (inner face only), and each of its landmarks goes to the nearest vertex here. {} when
     the alignment is poor (not a face like it)."""
-    import open3d as o3d
+    o3d = open3d()
 
     from . import load_model
 

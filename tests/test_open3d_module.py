@@ -1,0 +1,48 @@
+"""pointface imports Open3D without dash (its plotly viewer's web stack), and nothing else sees the
+difference. Each case runs in a fresh interpreter: which modules a process has is the point."""
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _run(code: str, path: str = "") -> subprocess.CompletedProcess:
+    env_path = f"{path}:{REPO}" if path else str(REPO)
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True,
+                          text=True, env={"PYTHONPATH": env_path, "PATH": "/usr/bin:/bin"})
+
+
+def test_open3d_comes_without_dash_and_its_plotly_viewer_still_finds_the_real_dash():
+    out = _run("""
+        import sys
+        from pointface.open3d_module import open3d
+        o3d = open3d()
+        assert o3d.geometry.PointCloud() is not None
+        assert "dash" not in sys.modules, "dash was imported with open3d"
+        import dash
+        assert hasattr(dash, "__file__"), "import dash gave the stand-in"
+        viewer = sys.modules["open3d.visualization.draw_plotly"]
+        assert viewer.html.Div is dash.html.Div
+        assert open3d() is o3d
+        print("ok")
+    """)
+    assert out.stdout.strip() == "ok", out.stderr
+
+
+def test_an_open3d_that_imports_dash_differently_is_imported_as_it_is(tmp_path):
+    (tmp_path / "dash").mkdir()
+    (tmp_path / "dash" / "__init__.py").write_text("")
+    (tmp_path / "dash" / "parts.py").write_text("Div = 'the real one'\n")
+    (tmp_path / "open3d").mkdir()
+    (tmp_path / "open3d" / "__init__.py").write_text("from dash.parts import Div\n")
+    out = _run("""
+        import sys
+        from pointface.open3d_module import open3d
+        o3d = open3d()
+        assert o3d.Div == "the real one", o3d.Div
+        assert hasattr(sys.modules["dash"], "__file__")
+        print("ok")
+    """, path=str(tmp_path))
+    assert out.stdout.strip() == "ok", out.stderr
