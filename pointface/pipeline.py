@@ -129,6 +129,8 @@ def local_pool(workers: int):
     # fought over them (1.15-1.39x instead of up to 2x). Set in each worker before its first job
     # imports numpy or Open3D, from our variables as they are now: a forkserver's children
     # inherit the server's environment, which is ours of when the process's first pool started.
+    # (A forkserver preloads the parent's __main__: a script that imported numpy before setting
+    # its variables has given its workers numpy's threads by then.)
     return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context(method),
                                initializer=worker_defaults, initargs=(thread_settings(),))
 

@@ -308,3 +308,6 @@ def test_a_smile_moves_the_mouth_corners_and_leaves_the_eyes(procedural_model):
     eye_v = np.mean([truth["landmarks_px"][k][1] for k in truth["landmarks_px"] if k.startswith("eye")])
     assert changed.sum() > 100 and np.nonzero(changed)[0].min() > eye_v
     assert smile_truth["smile_mm"] == 8.0 and truth["smile_mm"] == 0.0
+    for bad in (-2.0, float("nan")):
+        with pytest.raises(ValueError, match="smile_mm"):
+            synthesize(m, rng=np.random.default_rng(0), smile_mm=bad)
