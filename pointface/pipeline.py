@@ -129,8 +129,9 @@ def local_pool(workers: int):
     # fought over them (1.15-1.39x instead of up to 2x). Set in each worker before its first job
     # imports numpy or Open3D, from our variables as they are now: a forkserver's children
     # inherit the server's environment, which is ours of when the process's first pool started.
-    # (A forkserver preloads the parent's __main__: a script that imported numpy before setting
-    # its variables has given its workers numpy's threads by then.)
+    # (A forkserver also re-imports the parent's __main__, in the environment of when the first
+    # pool started: a script that imports numpy at its top gives every worker numpy's threads as
+    # that environment set them, whatever worker_defaults sets later.)
     return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context(method),
                                initializer=worker_defaults, initargs=(thread_settings(),))
 

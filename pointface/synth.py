@@ -168,7 +168,7 @@ def synthesize(model: MorphableModel, *, rng: np.random.Generator, coefficients=
     also its fields (`scene`) and what was drawn for it (`scene_draws`).
     """
     if not (np.isfinite(smile_mm) and smile_mm >= 0):
-        raise ValueError(f"smile_mm {smile_mm}: a distance, not negative")
+        raise ValueError(f"smile_mm {smile_mm}: a finite distance, not negative")
     if coefficients is None:
         coefficients = np.clip(rng.standard_normal(model.n_components), -3, 3)
     coefficients = np.asarray(coefficients, dtype=np.float64)

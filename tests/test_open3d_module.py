@@ -46,3 +46,36 @@ def test_an_open3d_that_imports_dash_differently_is_imported_as_it_is(tmp_path):
         print("ok")
     """, path=str(tmp_path))
     assert out.stdout.strip() == "ok", out.stderr
+
+
+def test_an_open3d_that_uses_a_dash_name_while_it_is_imported_gets_the_real_dash(tmp_path):
+    (tmp_path / "dash").mkdir()
+    (tmp_path / "dash" / "__init__.py").write_text("from . import html\n")
+    (tmp_path / "dash" / "html.py").write_text("Div = 'the real one'\n")
+    (tmp_path / "open3d").mkdir()
+    (tmp_path / "open3d" / "__init__.py").write_text("import dash\nDiv = dash.html.Div\n")
+    out = _run("""
+        import sys
+        from pointface.open3d_module import open3d
+        o3d = open3d()
+        assert o3d.Div == "the real one", o3d.Div
+        assert hasattr(sys.modules["dash"], "__file__")
+        print("ok")
+    """, path=str(tmp_path))
+    assert out.stdout.strip() == "ok", out.stderr
+
+
+def test_a_thread_asking_while_open3d_is_imported_waits_for_the_whole_module(tmp_path):
+    (tmp_path / "open3d").mkdir()
+    (tmp_path / "open3d" / "__init__.py").write_text("import time\ntime.sleep(0.5)\nREADY = True\n")
+    out = _run("""
+        import threading, time
+        from pointface.open3d_module import open3d
+        first = threading.Thread(target=open3d)
+        first.start()
+        time.sleep(0.1)  # the first import is in its sleep, open3d half initialised
+        assert getattr(open3d(), "READY", False), "got a half-imported open3d"
+        first.join()
+        print("ok")
+    """, path=str(tmp_path))
+    assert out.stdout.strip() == "ok", out.stderr
