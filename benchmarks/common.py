@@ -43,11 +43,15 @@ def write_section(name: str, text: str) -> None:
     path.write_text(body)
 
 
+def _table_cell(value) -> str:
+    return str(value).replace("|", "\\|")  # |yaw| inside a cell is not a column
+
+
 def markdown_table(frame) -> str:
     """A pandas DataFrame as a GitHub table (pandas' own to_markdown needs tabulate)."""
-    head = "| " + " | ".join(map(str, frame.columns)) + " |"
+    head = "| " + " | ".join(map(_table_cell, frame.columns)) + " |"
     rule = "|" + "---|" * len(frame.columns)
-    rows = ["| " + " | ".join(map(str, row)) + " |" for row in frame.itertuples(index=False)]
+    rows = ["| " + " | ".join(map(_table_cell, row)) + " |" for row in frame.itertuples(index=False)]
     return "\n".join([head, rule, *rows])
 
 

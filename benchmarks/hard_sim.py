@@ -49,6 +49,20 @@ def surface_rms(truth_model, truth, fitted_model, result) -> float:
     return _rms_to_mesh(true_pts, fitted, fitted_model)
 
 
+def rotation_error_deg(truth, result) -> float:
+    """The angle (deg) of the rotation between the true and the fitted head rotation (the same
+    model's frame on both sides)."""
+    relative = Pose.from_dict(truth["pose"]).rotation.T @ result.pose.rotation
+    return float(np.degrees(np.arccos(np.clip((np.trace(relative) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def nose_error_mm(fitted_model, result, truth) -> float:
+    """3-D distance (mm, camera frame) between the fitted and the true nose tip."""
+    tip = fitted_model.instance(result.shape_coefficients, result.expression_coefficients,
+                                vertices=[fitted_model.nose_tip])
+    return float(np.linalg.norm(result.pose.apply(tip)[0] - np.asarray(truth["nose_tip_mm"], float)))
+
+
 def span_floor_rms(model, truth, components) -> float:
     """The best a fit with the first `components` modes can do for a face of `model`: RMS
     distance (mm) from the true inner face to the least-squares approximation of its vertices
@@ -92,7 +106,7 @@ def expression_draws(model, seed):
 
 
 def frame(truth_model, seed, yaw_limit=60.0, modes=None, nose_depth_mm=(500.0, 1500.0),
-          expressions=False):
+          expressions=False, pitch_limit=20.0, roll_limit=15.0):
     """A hard frame of a random face of truth_model (only its first `modes` components when
     given), its nose tip at a depth drawn from `nose_depth_mm`; with `expressions` the face
     also expresses what `expression_draws` gives."""
@@ -104,7 +118,8 @@ def frame(truth_model, seed, yaw_limit=60.0, modes=None, nose_depth_mm=(500.0, 1
         alpha[modes:] = 0.0
     shape = truth_model.instance(alpha)
     pose = random_pose(truth_model, shape, k, rng, nose_depth_mm=nose_depth_mm,
-                       yaw_deg=(-yaw_limit, yaw_limit), pitch_deg=(-20.0, 20.0), roll_deg=(-15.0, 15.0))
+                       yaw_deg=(-yaw_limit, yaw_limit), pitch_deg=(-pitch_limit, pitch_limit),
+                       roll_deg=(-roll_limit, roll_limit))
     scene = random_scene(rng, camera)
     expression, smile_mm, label = expression_draws(truth_model, seed) if expressions else (None, 0.0, "neutral")
     scan, truth = synthesize(truth_model, rng=rng, coefficients=alpha, pose=pose, intrinsics=k,
@@ -123,6 +138,7 @@ def run_faces(truth_name, truth_model, fit_name, fit_model, n, seed0, components
         seconds = time.perf_counter() - start
         row = {"faces": truth_name, "fitted": fit_name, "scan": i, "camera": camera,
                "yaw_abs_deg": abs(truth["pose"]["rotation_deg"][1]),
+               "tilt_abs_deg": max(abs(truth["pose"]["rotation_deg"][0]), abs(truth["pose"]["rotation_deg"][2])),
                "nose_depth_mm": truth.get("nose_tip_mm", [0, 0, np.nan])[2],
                "status": result.status, "fit_s": seconds, "reasons": "; ".join(result.reasons),
                "expression": truth["expression_label"],
@@ -130,9 +146,11 @@ def run_faces(truth_name, truth_model, fit_name, fit_model, n, seed0, components
                                                       ("glasses", scene.glasses), ("hand", scene.hand)) if on)}
         row["nose_hidden"] = nose_hidden(depth, truth)
         if result.shape_coefficients:
+            row["nose_error_mm"] = nose_error_mm(fit_model, result, truth)
             if truth_model is fit_model:
                 row["shape_rmse_mm"] = shape_rmse(fit_model, result.shape_coefficients,
                                                   truth["shape_coefficients"])
+                row["rotation_error_deg"] = rotation_error_deg(truth, result)
             row["surface_rms_mm"] = surface_rms(truth_model, truth, fit_model, result)
         if truth_model is fit_model and components < truth_model.n_components:
             row["span_floor_rms_mm"] = span_floor_rms(truth_model, truth, components)
@@ -189,6 +207,21 @@ def expression_table(expressive, neutral):
     return pd.DataFrame(rows)
 
 
+def tilt_table(table):
+    """By the larger of |pitch| and |roll|."""
+    rows = []
+    for low, high in ((0, 10), (10, 20), (20, 30)):
+        t = table[(table.tilt_abs_deg > low) & (table.tilt_abs_deg <= high)] if low else table[table.tilt_abs_deg <= high]
+        ok = t[t.status == "ok"]
+        label = f"({low}, {high}] deg" if low else f"[0, {high}] deg"
+        rows.append({"max(|pitch|, |roll|)": label, "scans": len(t), "ok": len(ok),
+                     "median shape RMSE mm (ok)": round(float(ok.shape_rmse_mm.median()), 2) if len(ok) else "",
+                     "ok with RMSE > 3 mm": int((ok.shape_rmse_mm > 3).sum()),
+                     "median rotation error deg (ok)": round(float(ok.rotation_error_deg.median()), 1) if len(ok) else "",
+                     "ok rotated > 5 deg off": int((ok.rotation_error_deg > 5).sum())})
+    return pd.DataFrame(rows)
+
+
 def run_non_faces(model, n):
     rows = []
     for kind in ("wall", "ball", "torso", "room"):
@@ -209,7 +242,10 @@ def yaw_table(table):
     out = pd.DataFrame({"scans": table.groupby(bins, observed=False).size(),
                         "refused": table[table.status != "ok"].groupby(bins[table.status != "ok"], observed=False).size(),
                         "median shape RMSE mm (ok)": ok.groupby(okbins, observed=False).shape_rmse_mm.median().round(2),
-                        "ok with RMSE > 3 mm": ok[ok.shape_rmse_mm > 3].groupby(okbins[ok.shape_rmse_mm > 3], observed=False).size()})
+                        "ok with RMSE > 3 mm": ok[ok.shape_rmse_mm > 3].groupby(okbins[ok.shape_rmse_mm > 3], observed=False).size(),
+                        "median rotation error deg (ok)": ok.groupby(okbins, observed=False).rotation_error_deg.median().round(1),
+                        "ok rotated > 5 deg off": ok[ok.rotation_error_deg > 5].groupby(okbins[ok.rotation_error_deg > 5], observed=False).size(),
+                        "median nose tip error mm (ok)": ok.groupby(okbins, observed=False).nose_error_mm.median().round(1)})
     out.index = [f"|yaw| {b}" for b in out.index.astype(str)]
     return out.fillna(0).reset_index(names="yaw")
 
@@ -275,6 +311,9 @@ def main():
     neutral = run_faces("ICT", ict, "ICT", ict, n, 10000, yaw_limit=45.0)
     expressive.to_csv(out / "hard_sim_expressions.csv", index=False)
     neutral.to_csv(out / "hard_sim_expressions_neutral.csv", index=False)
+    # The issue's range of head pitch and roll is +-30 deg; the frames above draw +-20 and +-15.
+    tilted = run_faces("ICT", ict, "ICT", ict, n, 11000, yaw_limit=45.0, pitch_limit=30.0, roll_limit=30.0)
+    tilted.to_csv(out / "hard_sim_tilted.csv", index=False)
     nonface = run_non_faces(load_model("default"), 2 if args.quick else 10)
     nonface.to_csv(out / "hard_sim_non_faces.csv", index=False)
     nf = nonface.groupby("kind").agg(frames=("status", "size"),
@@ -311,6 +350,10 @@ def main():
             "expressed face, so a wide-open jaw moves them by up to about 18 mm; the medians are "
             "over each run's own ok fits:\n\n"
             + markdown_table(expression_table(expressive, neutral))
+            + "\n\n### ICT faces pitched and rolled to +-30 deg (yaw to +-45 deg)\n\n"
+            "The issue's range of pitch and roll; the frames above draw pitch to +-20 and roll to "
+            "+-15 deg. Rotation error: the angle between the true and the fitted head rotation.\n\n"
+            + markdown_table(tilt_table(tilted))
             + "\n\n### Frames without a face (the packaged default model)\n\n" + markdown_table(nf) + "\n")
     print(text)
     write_section("hard-sim", text)

@@ -37,6 +37,10 @@ MODELS = {"ict": SHARED / "models" / "ict-facekit" / "FaceXModel", "default": "d
           "procedural": "procedural"}
 NAMES = ("nose_tip", "eye_outer_right", "eye_inner_right", "eye_inner_left", "eye_outer_left",
          "mouth_right", "mouth_left")
+# Labelled points that expressions move least (points15.json): the head's rotation between two
+# frames of one person is measured on them.
+RIGID_POINTS = ("eye_outer_right", "eye_inner_right", "eye_inner_left", "eye_outer_left",
+                "nose_tip", "nostril_right", "nostril_left")
 
 
 def labelled_point(depth, uv):
@@ -57,6 +61,7 @@ def fit_frames(model, frames):
         k = load_intrinsics_json(path.with_name(path.stem + ".intrinsics.json"))
         depth = load_depth(path, k)
         labels = json.loads(path.with_name(path.stem + ".landmarks.json").read_text())
+        points15 = json.loads(path.with_name(path.stem + ".points15.json").read_text())
         start = time.perf_counter()
         result, _ = fit_scan(depth, model, options)
         seconds = time.perf_counter() - start
@@ -80,6 +85,9 @@ def fit_frames(model, frames):
                     row[f"{name}_mm"] = float(np.linalg.norm(vertices[model.landmarks[name]] - target))
             row["coefficients"] = list(result.shape_coefficients[:10])
             row["yaw_deg"] = result.pose.rotation_deg[1]
+            row["rotation"] = result.pose.rotation.ravel().tolist()
+        rigid = {name: labelled_point(depth, points15[name]) for name in RIGID_POINTS}
+        row["rigid_points"] = {name: p.tolist() for name, p in rigid.items() if p is not None}
         rows.append(row)
         print(f"{path.parent.name}/{path.name}: {result.status:11s} nose {row.get('nose_tip_mm', np.nan):6.1f} mm  "
               f"{seconds:.2f} s  {row['reasons'][:80]}", flush=True)
@@ -97,6 +105,40 @@ def consistency(table):
     return float(np.median(d[same & upper])), float(np.median(d[~same & upper]))
 
 
+def kabsch_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The rotation R that best maps points a onto points b (least squares, after centring)."""
+    u, _, vt = np.linalg.svd((a - a.mean(axis=0)).T @ (b - b.mean(axis=0)))
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    return vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+
+
+def angle_deg(rotation: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def rotation_agreement(table, min_points=6):
+    """For every pair of one person's ok fits: the head's rotation from one frame to the other
+    as the fits have it (R_j R_i^T) against the rotation of the labelled rigid points (Kabsch,
+    on at least min_points seen in both). Returns (disagreement deg, labelled rotation deg) per
+    pair; the labels' own noise (a pixel is 2.5 mm at 0.9 m) is part of the disagreement."""
+    ok = table[(table.status == "ok")].dropna(subset=["rotation"])
+    disagreement, turned = [], []
+    for _, group in ok.groupby("person"):
+        rows = group.to_dict("records")
+        for i in range(len(rows)):
+            for j in range(i + 1, len(rows)):
+                a, b = rows[i]["rigid_points"], rows[j]["rigid_points"]
+                common = [n for n in RIGID_POINTS if n in a and n in b]
+                if len(common) < min_points:
+                    continue
+                labelled = kabsch_rotation(np.array([a[n] for n in common]), np.array([b[n] for n in common]))
+                ri = np.reshape(rows[i]["rotation"], (3, 3))
+                rj = np.reshape(rows[j]["rotation"], (3, 3))
+                disagreement.append(angle_deg(labelled.T @ (rj @ ri.T)))
+                turned.append(angle_deg(labelled))
+    return np.asarray(disagreement), np.asarray(turned)
+
+
 def summary(name, table):
     ok = table.status == "ok"
     nose = table.nose_tip_mm
@@ -104,6 +146,7 @@ def summary(name, table):
     corners = corners[np.isfinite(corners)]
     within, between = consistency(table)
     failed_far = int(((table.nose_tip_mm > 20) & ok).sum())
+    disagreement, turned = rotation_agreement(table)
     return {"model": name, "frames": len(table), "ok": int(ok.sum()),
             "nose candidate median mm": round(float(table.candidate_mm.median()), 1),
             "fitted nose median mm": round(float(nose.median()), 1),
@@ -111,6 +154,11 @@ def summary(name, table):
             "ok fits > 20 mm off": failed_far,
             "eye/mouth corners median mm": round(float(np.median(corners)), 1) if corners.size else None,
             "same person / between people (sigma)": f"{within:.2f} / {between:.2f}",
+            "head rotation between frames: fitted vs labelled, median / 90 % deg (pairs)":
+                f"{np.median(disagreement):.1f} / {np.quantile(disagreement, 0.9):.1f} ({len(disagreement)}; "
+                f"labelled median {np.median(turned):.1f}; turned > 15 deg: "
+                f"{np.median(disagreement[turned > 15]) if (turned > 15).any() else np.nan:.1f})"
+                if len(disagreement) else "",
             "median fit s": round(float(table.fit_s.median()), 2)}
 
 
@@ -152,7 +200,11 @@ def main():
             f"`../shared/data/kinect2-faces`: {len(frames)} real Kinect v2 face crops of 6 people "
             "(0.7-1.0 m, expressions changing every frame, hand-labelled landmarks), fitted with "
             "`pointface fit`'s defaults. Errors are 3-D distances between the fitted model's "
-            "landmark vertices and the labelled pixels back-projected.\n\n"
+            "landmark vertices and the labelled pixels back-projected. Head rotation between "
+            "frames: for every pair of one person's ok fits, the rotation from one frame to the "
+            "other as the fits have it against the rotation of the labelled eye corners, nose tip "
+            "and nostrils back-projected (Kabsch, at least 6 of the 7 seen in both frames); the "
+            "labels' own noise (a pixel is 2.5 mm at 0.9 m) is part of it.\n\n"
             + markdown_table(frame)
             + "\n\n`../shared/data/pcl-person-kinect1` (real Kinect v1 frame, person with torso, "
               "head in profile, facing image-right):\n" + "\n".join(pcl) + "\n")
