@@ -209,6 +209,7 @@ def expression_table(expressive, neutral):
 
 def tilt_table(table):
     """By the larger of |pitch| and |roll|."""
+    table = table.reindex(columns=table.columns.union(["shape_rmse_mm", "rotation_error_deg"]))
     rows = []
     for low, high in ((0, 10), (10, 20), (20, 30)):
         t = table[(table.tilt_abs_deg > low) & (table.tilt_abs_deg <= high)] if low else table[table.tilt_abs_deg <= high]
@@ -247,7 +248,9 @@ def yaw_table(table):
                         "ok rotated > 5 deg off": ok[ok.rotation_error_deg > 5].groupby(okbins[ok.rotation_error_deg > 5], observed=False).size(),
                         "median nose tip error mm (ok)": ok.groupby(okbins, observed=False).nose_error_mm.median().round(1)})
     out.index = [f"|yaw| {b}" for b in out.index.astype(str)]
-    return out.fillna(0).reset_index(names="yaw")
+    counts = ["scans", "refused", "ok with RMSE > 3 mm", "ok rotated > 5 deg off"]
+    out[counts] = out[counts].fillna(0).astype(int)
+    return out.fillna("").reset_index(names="yaw")  # a median of no fits is blank, not 0
 
 
 def depth_table(table):

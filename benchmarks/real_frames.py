@@ -119,10 +119,11 @@ def angle_deg(rotation: np.ndarray) -> float:
 def rotation_agreement(table, min_points=6):
     """For every pair of one person's ok fits: the head's rotation from one frame to the other
     as the fits have it (R_j R_i^T) against the rotation of the labelled rigid points (Kabsch,
-    on at least min_points seen in both). Returns (disagreement deg, labelled rotation deg) per
-    pair; the labels' own noise (a pixel is 2.5 mm at 0.9 m) is part of the disagreement."""
+    on at least min_points seen in both). Returns (disagreement, labelled rotation, fitted
+    rotation), in deg per pair; the labels' own noise (a pixel is 2.5 mm at 0.9 m) is part of
+    the disagreement."""
     ok = table[(table.status == "ok")].dropna(subset=["rotation"])
-    disagreement, turned = [], []
+    disagreement, turned, fitted = [], [], []
     for _, group in ok.groupby("person"):
         rows = group.to_dict("records")
         for i in range(len(rows)):
@@ -136,7 +137,8 @@ def rotation_agreement(table, min_points=6):
                 rj = np.reshape(rows[j]["rotation"], (3, 3))
                 disagreement.append(angle_deg(labelled.T @ (rj @ ri.T)))
                 turned.append(angle_deg(labelled))
-    return np.asarray(disagreement), np.asarray(turned)
+                fitted.append(angle_deg(rj @ ri.T))
+    return np.asarray(disagreement), np.asarray(turned), np.asarray(fitted)
 
 
 def summary(name, table):
@@ -146,7 +148,9 @@ def summary(name, table):
     corners = corners[np.isfinite(corners)]
     within, between = consistency(table)
     failed_far = int(((table.nose_tip_mm > 20) & ok).sum())
-    disagreement, turned = rotation_agreement(table)
+    disagreement, turned, fitted = rotation_agreement(table)
+    # Turned by both accounts: label noise alone can make a still head look turned.
+    far = (turned > 15) & (fitted > 15)
     return {"model": name, "frames": len(table), "ok": int(ok.sum()),
             "nose candidate median mm": round(float(table.candidate_mm.median()), 1),
             "fitted nose median mm": round(float(nose.median()), 1),
@@ -156,8 +160,8 @@ def summary(name, table):
             "same person / between people (sigma)": f"{within:.2f} / {between:.2f}",
             "head rotation between frames: fitted vs labelled, median / 90 % deg (pairs)":
                 f"{np.median(disagreement):.1f} / {np.quantile(disagreement, 0.9):.1f} ({len(disagreement)}; "
-                f"labelled median {np.median(turned):.1f}; turned > 15 deg: "
-                f"{np.median(disagreement[turned > 15]) if (turned > 15).any() else np.nan:.1f})"
+                f"labelled median {np.median(turned):.1f}; turned > 15 deg by both: "
+                f"{np.median(disagreement[far]) if far.any() else np.nan:.1f}, {int(far.sum())} pairs)"
                 if len(disagreement) else "",
             "median fit s": round(float(table.fit_s.median()), 2)}
 

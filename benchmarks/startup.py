@@ -66,6 +66,8 @@ def main():
                         help="the version before open3d_module (default)")
     parser.add_argument("--runs", type=int, default=7)
     args = parser.parse_args()
+    if args.runs < 1:
+        parser.error("--runs must be at least 1")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         versions = {"this checkout": ROOT, args.revision: extract(args.revision, tmp / "base")}
@@ -75,8 +77,9 @@ def main():
                        env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
         # Each version writes its own JSON: the timings reported are each one's own.
         outputs = {name: tmp / f"out_{i}" for i, name in enumerate(versions)}
+        real_fit = f"pointface fit {REAL_CROP.relative_to(ROOT)} --json fit.json"
         commands = {"pointface --help": lambda out: ["--help"],
-                    f"pointface fit {REAL_CROP.relative_to(ROOT)} --json fit.json":
+                    real_fit:
                         lambda out: ["fit", str(REAL_CROP), "--json", str(out / "fit.json")],
                     "pointface fit synthetic.png (synth --seed 3, 640x480)":
                         lambda out: ["fit", str(scan), "--json", str(out / "fit_synthetic.json")]}
@@ -91,6 +94,8 @@ def main():
             for i in range(args.runs):
                 order = list(versions.items())[::1 if i % 2 == 0 else -1]
                 for name, root in order:
+                    for old in outputs[name].iterdir():  # a refused fit writes none
+                        old.unlink()
                     elapsed, status = run(root, command(outputs[name]), tmp)
                     times[name].append(elapsed)
                     statuses[name].add(status)
@@ -102,8 +107,9 @@ def main():
                          f"{args.revision}, median s (range)": f"{np.median(old):.2f} ({old.min():.2f}-{old.max():.2f})",
                          "ratio of medians": round(float(np.median(new) / np.median(old)), 3)})
             print(json.dumps(rows[-1]), flush=True)
-        fit_s = {name: json.loads((out / "fit.json").read_text())["timings"].get("fit_s", float("nan"))
-                 for name, out in outputs.items()}
+            if label == real_fit:
+                fit_s = {name: json.loads((out / "fit.json").read_text())["timings"]["fit_s"]
+                         if (out / "fit.json").exists() else float("nan") for name, out in outputs.items()}
     table = pd.DataFrame(rows)
     text = (f"## Start to finish\n\nMachine: {machine()}. Script: `benchmarks/startup.py {args.revision}` "
             f"(whole commands in fresh processes, {args.runs} runs each, the two versions alternating; "

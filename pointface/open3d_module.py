@@ -19,7 +19,7 @@ import sys
 import threading
 import types
 
-_LOCK = threading.Lock()
+_LOCK = threading.RLock()  # re-entrant: open3d's own import may ask again, as in a circular import
 
 
 class _DashName:
@@ -52,7 +52,7 @@ def _public_dash_name(name: str) -> _DashName:
 def open3d():
     """The open3d module (imported once; see the module's docstring)."""
     module = sys.modules.get("open3d")
-    if module is not None and not getattr(module.__spec__, "_initializing", False):
+    if module is not None and not getattr(getattr(module, "__spec__", None), "_initializing", False):
         return module
     with _LOCK:
         if "open3d" in sys.modules or "dash" in sys.modules:
@@ -64,9 +64,10 @@ def open3d():
         sys.modules["dash"] = stand_in
         try:
             return importlib.import_module("open3d")
-        except (ImportError, AttributeError, RecursionError):
+        except Exception:
             # An open3d that imports dash's submodules or uses a dash name while it is
-            # imported: forget what it half imported and import it as it is.
+            # imported: forget what it half imported and import it as it is (a genuine error
+            # comes again from there).
             for name in set(sys.modules) - before:
                 if name.partition(".")[0] in ("open3d", "dash"):
                     del sys.modules[name]

@@ -67,13 +67,15 @@ def test_an_open3d_that_uses_a_dash_name_while_it_is_imported_gets_the_real_dash
 
 def test_a_thread_asking_while_open3d_is_imported_waits_for_the_whole_module(tmp_path):
     (tmp_path / "open3d").mkdir()
-    (tmp_path / "open3d" / "__init__.py").write_text("import time\ntime.sleep(0.5)\nREADY = True\n")
+    (tmp_path / "open3d" / "__init__.py").write_text(
+        "import builtins, time\nbuiltins.IMPORTING.set()\ntime.sleep(0.3)\nREADY = True\n")
     out = _run("""
-        import threading, time
+        import builtins, threading
         from pointface.open3d_module import open3d
+        builtins.IMPORTING = threading.Event()
         first = threading.Thread(target=open3d)
         first.start()
-        time.sleep(0.1)  # the first import is in its sleep, open3d half initialised
+        builtins.IMPORTING.wait()  # the first import is in its sleep, open3d half initialised
         assert getattr(open3d(), "READY", False), "got a half-imported open3d"
         first.join()
         print("ok")
