@@ -2,13 +2,32 @@
 from __future__ import annotations
 
 import datetime
+import io
 import os
 import platform
 import re
+import subprocess
+import tarfile
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared"
+
+
+def extract_package(revision: str, into: Path) -> Path:
+    """The revision's `pointface/` (from `git archive`) written under `into`; returns `into`."""
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", revision, "pointface"],
+                             check=True, capture_output=True).stdout
+    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+        tar.extractall(into, filter="data")
+    return into
+
+
+def rotation_angle_deg(rotation) -> float:
+    """The angle (deg) of a 3x3 rotation matrix."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 def machine() -> str:

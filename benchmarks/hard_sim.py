@@ -26,7 +26,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from common import ROOT, SHARED, machine, markdown_table, write_section  # noqa: E402
+from common import ROOT, SHARED, machine, markdown_table, rotation_angle_deg, write_section  # noqa: E402
 
 from pointface.camera import KINECT_V1, KINECT_V2  # noqa: E402
 from pointface.depth import DepthMap, check_depth_map  # noqa: E402
@@ -53,7 +53,7 @@ def rotation_error_deg(truth, result) -> float:
     """The angle (deg) of the rotation between the true and the fitted head rotation (the same
     model's frame on both sides)."""
     relative = Pose.from_dict(truth["pose"]).rotation.T @ result.pose.rotation
-    return float(np.degrees(np.arccos(np.clip((np.trace(relative) - 1.0) / 2.0, -1.0, 1.0))))
+    return rotation_angle_deg(relative)
 
 
 def nose_error_mm(fitted_model, result, truth) -> float:

@@ -24,7 +24,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from common import ROOT, SHARED, machine, markdown_table, write_section  # noqa: E402
+from common import ROOT, SHARED, machine, markdown_table, rotation_angle_deg, write_section  # noqa: E402
 
 from pointface.camera import backproject, load_intrinsics_json  # noqa: E402
 from pointface.depth import load_depth  # noqa: E402
@@ -112,10 +112,6 @@ def kabsch_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return vt.T @ np.diag([1.0, 1.0, d]) @ u.T
 
 
-def angle_deg(rotation: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0))))
-
-
 def rotation_agreement(table, min_points=6):
     """For every pair of one person's ok fits: the head's rotation from one frame to the other
     as the fits have it (R_j R_i^T) against the rotation of the labelled rigid points (Kabsch,
@@ -135,9 +131,9 @@ def rotation_agreement(table, min_points=6):
                 labelled = kabsch_rotation(np.array([a[n] for n in common]), np.array([b[n] for n in common]))
                 ri = np.reshape(rows[i]["rotation"], (3, 3))
                 rj = np.reshape(rows[j]["rotation"], (3, 3))
-                disagreement.append(angle_deg(labelled.T @ (rj @ ri.T)))
-                turned.append(angle_deg(labelled))
-                fitted.append(angle_deg(rj @ ri.T))
+                disagreement.append(rotation_angle_deg(labelled.T @ (rj @ ri.T)))
+                turned.append(rotation_angle_deg(labelled))
+                fitted.append(rotation_angle_deg(rj @ ri.T))
     return np.asarray(disagreement), np.asarray(turned), np.asarray(fitted)
 
 

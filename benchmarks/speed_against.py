@@ -20,11 +20,9 @@ single_threaded_defaults()  # as `pointface fit` runs, before numpy loads
 
 import argparse  # noqa: E402
 import importlib  # noqa: E402
-import io  # noqa: E402
 import json  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
-import tarfile  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -32,7 +30,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from common import ROOT, SHARED, machine, markdown_table, write_section  # noqa: E402
+from common import ROOT, SHARED, extract_package, machine, markdown_table, write_section  # noqa: E402
 from hard_sim import ICT, frame  # noqa: E402
 
 from pointface.camera import load_intrinsics_json, sidecar_path  # noqa: E402
@@ -44,10 +42,7 @@ BASE_PACKAGE = "pointface_base"
 
 def import_revision(revision: str, into: Path):
     """The revision's pointface package, imported as BASE_PACKAGE from a copy under `into`."""
-    archive = subprocess.run(["git", "-C", str(ROOT), "archive", revision, "pointface"],
-                             check=True, capture_output=True).stdout
-    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
-        tar.extractall(into, filter="data")
+    extract_package(revision, into)
     (into / "pointface").rename(into / BASE_PACKAGE)
     sys.path.insert(0, str(into))
     return importlib.import_module(BASE_PACKAGE)

@@ -12,11 +12,9 @@ on PYTHONPATH; this checkout's is put first the same way.
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import subprocess
 import sys
-import tarfile
 import tempfile
 import time
 from pathlib import Path
@@ -24,18 +22,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from common import ROOT, machine, markdown_table, write_section
+from common import ROOT, extract_package, machine, markdown_table, write_section
 
 REAL_CROP = ROOT / "data" / "kinect2-faces" / "person01_07.png"
-
-
-def extract(revision: str, into: Path) -> Path:
-    """A folder holding the revision's pointface package."""
-    archive = subprocess.run(["git", "-C", str(ROOT), "archive", revision, "pointface"],
-                             check=True, capture_output=True).stdout
-    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
-        tar.extractall(into, filter="data")
-    return into
 
 
 # The package must be the one under STARTUP_ROOT (not this checkout's editable install, not one in
@@ -70,7 +59,7 @@ def main():
         parser.error("--runs must be at least 1")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        versions = {"this checkout": ROOT, args.revision: extract(args.revision, tmp / "base")}
+        versions = {"this checkout": ROOT, args.revision: extract_package(args.revision, tmp / "base")}
         scan = tmp / "synthetic.png"
         subprocess.run([sys.executable, "-c", "from pointface.cli import main; main()", "synth",
                         str(scan), "--seed", "3"], check=True, capture_output=True, cwd=tmp,
