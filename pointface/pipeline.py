@@ -85,6 +85,10 @@ def fit_many(paths, model_path, options: FitOptions, *, intrinsics_spec, preproc
     usual `if __name__ == "__main__":` guard."""
     jobs = [(str(p), model_path, options, intrinsics_spec, preprocessing) for p in paths]
     results = [None] * len(jobs)
+    if jobs and not scheduler:  # a model no scan can fit is one error, not one per scan
+        from .models.conform import check_fittable
+
+        check_fittable(_cached_model(model_path))
     if scheduler and jobs:
         from dask.distributed import as_completed
 

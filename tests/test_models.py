@@ -86,6 +86,9 @@ def test_statismo_fixtures(name):
     assert m.regions["crop"].any()
     if name == "random-momo.h5":
         assert m.n_expressions == 10
+    else:  # its landmarks are scalismo's text lines ("center.nose.tip 1 x y z"), the file's own
+        assert {"nose_tip", "eye_outer_left", "mouth_right"} <= set(m.landmarks)
+        assert not any("geometrically" in n for n in m.notes)
 
 
 def test_ict_subset(ict_model):
@@ -209,3 +212,38 @@ def test_a_scaled_basis_is_reexpressed_and_the_override_wins(tmp_path):
         load_model(tmp_path / "scaled.mat", landmarks=tmp_path / "bad.json")
     out = CliRunner().invoke(cli, ["model", "info", str(tmp_path / "scaled.mat")])
     assert out.exit_code == 0 and "corrections" in out.output
+
+
+def test_a_basis_carrying_the_standard_deviations_beside_unit_ones_keeps_its_variation(tmp_path):
+    """BFM's formula is mean + shapePC (alpha .* shapeEV): a file whose shapePC columns carry the
+    scale, with shapeEV all 1, is the same model; its column lengths are its sigmas."""
+    face = load_model("default")
+    k = 8
+    scipy.io.savemat(tmp_path / "scaled.mat", {
+        "shapeMU": (face.mean.reshape(-1, 1) * 1000).astype(np.float32),
+        "shapePC": (face.basis[:, :k] * face.sigma[:k] * 1000).astype(np.float32),
+        "shapeEV": np.ones((k, 1), np.float32),
+        "tl": (face.triangles[:, [0, 2, 1]] + 1).astype(np.float64)})
+    model = load_model(tmp_path / "scaled.mat")
+    np.testing.assert_allclose(model.sigma, face.sigma[:k], rtol=1e-3)
+    assert _orthonormal(model, 1e-3) and any("not of unit length" in n for n in model.notes)
+
+
+def test_a_model_that_cannot_fit_a_face_is_refused_by_fit_but_still_described(tmp_path):
+    from pointface.fitting import fit
+    from pointface.models.export import write_layout
+    from pointface.synth import synthesize
+
+    face = load_model("default")
+    scan, _ = synthesize(face, rng=np.random.default_rng(0))
+    from pointface.camera import KINECT_V1
+    from pointface.depth import DepthMap, check_depth_map
+
+    depth = DepthMap(check_depth_map(scan), KINECT_V1)
+    tiny = write_layout(replace(face, mean=face.mean * 0.02, sigma=face.sigma * 0.02),
+                        tmp_path / "tiny.npz", "npz")
+    still = write_layout(replace(face, sigma=face.sigma * 1e-7), tmp_path / "still.npz", "npz")
+    for path, message in ((tiny, "size in no unit"), (still, "no component moves a vertex")):
+        model = load_model(path)  # loads (`pointface model info` shows it, with the note)
+        with pytest.raises(ModelError, match=message):
+            fit(depth, model)

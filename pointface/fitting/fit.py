@@ -11,6 +11,7 @@ from ..errors import InputError
 from ..localise import LocaliseOptions, face_nose_candidates, localise, nose_near
 from ..models import MorphableModel
 from ..models.base import NOSE_ANCHOR
+from ..models.conform import check_fittable
 from ..open3d_module import open3d
 from ..pose import Pose
 from .icp import coarse_align
@@ -45,6 +46,7 @@ def fit_scan(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOp
              progress=None) -> tuple[FitResult, DepthMap | None]:
     """`fit`, also returning the face region it fitted (None when no face was found)."""
     options = options.resolved()  # the one default and check, shared with the CLI
+    check_fittable(model)
     if options.expression is None:
         options = replace(options, expression=bool(model.n_expressions)
                           and options.method == "gauss-newton")

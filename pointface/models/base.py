@@ -66,6 +66,19 @@ class MorphableModel:
                      .tobytes())
         return h.hexdigest()[:16]
 
+    @cached_property
+    def expression_fingerprint(self) -> str:
+        """The same for the expression part ("none" without one): `fingerprint` predates it and
+        is kept as it is (galleries and fit tables record it), so a model's expressions are
+        told apart by this one."""
+        if self.expression_basis is None:
+            return "none"
+        h = hashlib.sha256()
+        for a in (self.expression_basis, self.expression_sigma):
+            h.update(np.ascontiguousarray(a, dtype=np.float32).tobytes())
+        h.update(repr(self.expression_kind).encode())
+        return h.hexdigest()[:16]
+
     def instance(self, alpha=None, expression=None, vertices=None) -> np.ndarray:
         """Vertices (n, 3) mm of the face with shape coefficients alpha (in sigmas, the first
         len(alpha) components) and optional expression coefficients; `vertices` selects a subset."""
@@ -185,13 +198,25 @@ def with_default_regions(model: MorphableModel) -> MorphableModel:
     return replace(model, regions=regions)
 
 
-def orthonormalise(basis: np.ndarray, sigma: np.ndarray, source: str) -> tuple[np.ndarray, np.ndarray]:
-    """Columns of unit length; a scaled basis (statismo 0.8) has its scale moved into sigma."""
+def orthonormalise(basis: np.ndarray, sigma: np.ndarray, source: str) -> tuple[np.ndarray, np.ndarray, str | None]:
+    """Columns of unit length, with the file's meaning kept: (basis, sigma, a note or None).
+
+    The layouts mean instance = mean + basis (alpha * sigma). A basis whose columns are not of
+    unit length is read that way (each column's length moves into its sigma), except a basis
+    whose column lengths are the sigmas themselves, in proportion (statismo 0.8 stored
+    U * sqrt(variance) beside the variances): there the file's sigmas stay and the lengths go,
+    or every component would count its standard deviation twice."""
     norms = np.linalg.norm(basis, axis=0)
     if np.any(norms == 0):
         from ..errors import ModelError
         raise ModelError(f"{source}: basis has an all-zero component")
     if np.allclose(norms, 1.0, atol=1e-3):
-        return basis, sigma
-    # statismo 0.8 stored U * sqrt(variance): the variances themselves stay the sigmas.
-    return basis / norms, sigma
+        return basis, sigma, None
+    ratio = norms / sigma
+    if len(norms) > 1 and np.allclose(ratio, ratio[0], rtol=1e-2):
+        return basis / norms, sigma, ("basis: its columns' lengths are the standard deviations "
+                                      "(a scaled basis, as statismo 0.8 wrote); made unit, the "
+                                      "file's standard deviations kept")
+    return basis / norms, sigma * norms, ("basis: its columns are not of unit length; read as the "
+                                          "layout says (basis x standard deviations), each column's "
+                                          "length moved into its standard deviation")

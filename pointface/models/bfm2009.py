@@ -45,7 +45,7 @@ def load(path: Path) -> MorphableModel:
     tl = tl.astype(np.int64) - 1  # 1-based in the file
     if tl.min() < 0 or tl.max() >= n:
         raise ModelError(f"{path}: triangle indices outside 1..{n}")
-    basis, sigma = orthonormalise(pc, ev / UM_PER_MM, str(path))
+    basis, sigma, note = orthonormalise(pc, ev / UM_PER_MM, str(path))
     regions = {}
     if "segbin" in data and np.asarray(data["segbin"]).shape[0] == n:
         seg = np.asarray(data["segbin"]).astype(bool)
@@ -58,7 +58,7 @@ def load(path: Path) -> MorphableModel:
         name="BFM 2009", mean=mu.reshape(n, 3) / UM_PER_MM, basis=basis, sigma=sigma,
         # BFM's winding is opposite to OpenGL's front faces: flip it so normals point outward.
         triangles=tl[:, [0, 2, 1]].astype(np.int32), landmarks=landmarks, regions=regions,
-        source=str(path))
+        source=str(path), notes=(note,) if note else ())
 
 
 def _load_v73(path: Path) -> dict:

@@ -27,6 +27,7 @@ FACE_EXTENT_MM = (100.0, 450.0)
 UNITS = ((1.0, "mm"), (10.0, "cm"), (1000.0, "m"), (100.0, "dm"), (1e-3, "micrometres"))
 NOSE_TOLERANCE_MM = 15.0
 ORTHONORMAL_TOLERANCE = 1e-3
+MIN_COMPONENT_MM = 0.01  # below this at one sigma a component does not change a face
 
 
 def conform(model, source: str, landmarks: dict | None = None):
@@ -42,7 +43,7 @@ def conform(model, source: str, landmarks: dict | None = None):
     else:
         factor = 1.0
         notes.append(f"units: the mean is {extent:.4g} across, a face's size in no unit (um, mm, "
-                     "cm, dm, m: 100-450 mm); left as read (fits of real faces will be refused)")
+                     "cm, dm, m: 100-450 mm); left as read (`fit` refuses the model)")
     if factor != 1.0:
         mean, sigma = mean * factor, sigma * factor
         e_sigma = None if e_sigma is None else e_sigma * factor
@@ -95,6 +96,30 @@ def conform(model, source: str, landmarks: dict | None = None):
     return replace(model, mean=mean, basis=basis, sigma=sigma, expression_sigma=e_sigma,
                    triangles=np.ascontiguousarray(triangles, dtype=np.int32), landmarks=marks,
                    notes=tuple(notes))
+
+
+def unfit_for_faces(model) -> str | None:
+    """Why `model` cannot be fitted to a real face, or None: a mean face whose size is a face's in
+    no unit (FACE_EXTENT_MM after the unit correction), or components that do not change its
+    shape (a basis or standard deviations read wrong: every fit would be the mean face)."""
+    extent = float(np.ptp(model.mean, axis=0).max())
+    if not FACE_EXTENT_MM[0] <= extent <= FACE_EXTENT_MM[1]:
+        return (f"the mean face is {extent:.4g} mm across, a face's size in no unit "
+                f"({FACE_EXTENT_MM[0]:g}-{FACE_EXTENT_MM[1]:g} mm): not a face model this can fit")
+    if model.n_components:
+        moves = float((np.abs(model.basis).max(axis=0) * model.sigma).max())
+        if moves < MIN_COMPONENT_MM:
+            return (f"no component moves a vertex by {MIN_COMPONENT_MM:g} mm at one standard "
+                    f"deviation (at most {moves:.2g} mm): check its basis and standard deviations")
+    return None
+
+
+def check_fittable(model) -> None:
+    """Raise a ModelError naming the model's file when `unfit_for_faces` finds a reason: every
+    scan would otherwise be refused as faceless, blaming the scans for the model."""
+    unfit = unfit_for_faces(model)
+    if unfit:
+        raise ModelError(f"{model.source}: {unfit}")
 
 
 TRANSFER_MIN_FITNESS = 0.6    # share of the reference face within TRANSFER_MAX_MM after ICP

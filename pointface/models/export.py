@@ -82,9 +82,12 @@ def write_layout(model, path, layout: str) -> Path:
                 "f": model.triangles.astype(np.uint32)}
         path.write_bytes(pickle.dumps(data, protocol=2))
     elif layout == "npz":
+        expression = {} if not model.n_expressions else {
+            "expression_basis": model.expression_basis, "expression_sigma": model.expression_sigma,
+            "expression_names": np.array(model.expression_names), "expression_kind": np.array(model.expression_kind)}
         np.savez(path, mean=model.mean, basis=model.basis, sigma=model.sigma,
                  triangles=model.triangles, landmark_names=np.array(list(model.landmarks)),
-                 landmark_index=np.array(list(model.landmarks.values())))
+                 landmark_index=np.array(list(model.landmarks.values())), **expression)
     else:
         raise ValueError(f"layout {layout!r}: choose one of {', '.join(LAYOUTS)}")
     return path

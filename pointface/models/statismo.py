@@ -34,7 +34,7 @@ def load(path: Path) -> MorphableModel:
         if "shape/model/mean" not in f:
             raise ModelError(f"{path}: not a statismo model (no /shape/model/mean)")
         try:
-            mean, basis, sigma = _pca(f, "shape", path)
+            mean, basis, sigma, shape_note = _pca(f, "shape", path)
             cells = np.asarray(f["shape/representer/cells"])
         except KeyError as exc:
             raise ModelError(f"{path}: statismo layout incomplete ({exc})") from None
@@ -44,9 +44,9 @@ def load(path: Path) -> MorphableModel:
             raise ModelError(f"{path}: the mesh has no triangles (/shape/representer/cells is empty)")
         if triangles.max() >= n:
             raise ModelError(f"{path}: triangle indices beyond the {n} vertices")
-        expression_basis = expression_sigma = None
+        expression_basis = expression_sigma = expression_note = None
         if "expression/model/mean" in f:
-            e_mean, expression_basis, expression_sigma = _pca(f, "expression", path)
+            e_mean, expression_basis, expression_sigma, expression_note = _pca(f, "expression", path)
             if e_mean.size != mean.size:
                 raise ModelError(f"{path}: expression model has {e_mean.size // 3} vertices, "
                                  f"shape has {n}")
@@ -61,7 +61,9 @@ def load(path: Path) -> MorphableModel:
     return MorphableModel(name=f"statismo {path.name}", mean=mean, basis=basis, sigma=sigma,
                           triangles=triangles.astype(np.int32), landmarks=landmarks,
                           expression_basis=expression_basis, expression_sigma=expression_sigma,
-                          expression_names=names, source=str(path))
+                          expression_names=names, source=str(path),
+                          notes=tuple(n for n in (shape_note, expression_note and
+                                                  f"expression {expression_note}") if n))
 
 
 def _pca(f, group: str, path: Path):
@@ -73,23 +75,36 @@ def _pca(f, group: str, path: Path):
                          f"{basis.shape}, pcaVariance {variance.shape}")
     if (variance < 0).any():
         raise ModelError(f"{path}: /{group}/model/pcaVariance has negative variances")
-    basis, sigma = orthonormalise(basis, np.sqrt(variance), str(path))
-    return mean, basis, sigma
+    basis, sigma, note = orthonormalise(basis, np.sqrt(variance), str(path))
+    return mean, basis, sigma, note
 
 
 def _landmarks(f, mean: np.ndarray) -> dict:
-    """Named 3-D positions in /metadata/landmarks/json, snapped to the nearest vertex."""
-    if "metadata/landmarks/json" not in f:
-        return {}
-    raw = np.asarray(f["metadata/landmarks/json"]).ravel()[0]
-    try:
-        items = json.loads(raw.decode() if isinstance(raw, bytes) else str(raw))
-    except ValueError:
-        return {}
+    """Named 3-D positions in /metadata/landmarks/json (a list of {"id", "coordinates"}) or
+    /metadata/landmarks/text (scalismo's lines "id visible x y z"), snapped to the nearest vertex."""
+    def text(key):
+        raw = np.asarray(f[key]).ravel()[0]
+        return raw.decode(errors="replace") if isinstance(raw, bytes) else str(raw)
+
+    points = []
+    if "metadata/landmarks/json" in f:
+        try:
+            items = json.loads(text("metadata/landmarks/json"))
+        except ValueError:
+            items = []
+        points = [(item.get("id", ""), item.get("coordinates")) for item in
+                  (items if isinstance(items, list) else []) if isinstance(item, dict)]
+    elif "metadata/landmarks/text" in f:
+        for line in text("metadata/landmarks/text").splitlines():
+            fields = line.split()
+            if len(fields) == 5:
+                try:
+                    points.append((fields[0], [float(v) for v in fields[2:]]))
+                except ValueError:
+                    continue
     out = {}
-    for item in items if isinstance(items, list) else []:
-        name = LANDMARK_NAMES.get(item.get("id", ""), None)
-        coords = item.get("coordinates")
-        if name and coords is not None and len(coords) == 3:
+    for key, coords in points:
+        name = LANDMARK_NAMES.get(key)
+        if name and coords is not None and len(coords) == 3 and np.all(np.isfinite(coords)):
             out[name] = int(np.argmin(np.linalg.norm(mean - np.asarray(coords, float), axis=1)))
     return out
