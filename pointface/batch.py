@@ -115,6 +115,14 @@ def check_table_path(path: Path) -> None:
         raise InputError(f"{path}: the folder to write into does not exist")
     if not os.access(folder, os.W_OK | os.X_OK):
         raise InputError(f"{path}: the folder to write into is not writable")
+    if path.exists() and (not path.is_file() or path.stat().st_size):
+        # a file of the user's own (a spreadsheet, another tool's output) is never replaced
+        from .dataset import read_fit_table
+
+        try:
+            read_fit_table(path)
+        except InputError as exc:
+            raise InputError(f"{exc}; left as it is: choose another --table") from None
 
 
 def fit_to_table(paths, table, model_path="default", options=None, *, intrinsics_spec=None,

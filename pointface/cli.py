@@ -16,7 +16,7 @@ from pathlib import Path  # noqa: E402
 import click  # noqa: E402
 
 from . import __version__  # noqa: E402
-from .errors import EXIT_BAD_INPUT, EXIT_FIT_FAILED, FitFailed, PointfaceError  # noqa: E402
+from .errors import EXIT_BAD_INPUT, EXIT_FIT_FAILED, FitFailed, PointfaceError, ReferencePointError  # noqa: E402
 
 CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 
@@ -305,6 +305,8 @@ def fit(scans, model_path, intrinsics, method, components, near, far, band, roi,
         result, face = fit_file(scan, model, settings, intrinsics=k, intrinsics_source=k_source,
                                 preprocessing=_preprocessing(near, far, band, roi, median, depth_scale),
                                 progress=progress)
+    except ReferencePointError as exc:  # the library does not know the points' file
+        raise ReferencePointError(f"{landmarks}: {exc}") from None
     finally:
         progress.close()
     from dataclasses import replace
@@ -425,7 +427,11 @@ def _print_fit(result):
                f"covers the scan, coverage {100 * m['coverage']:.0f} % of {m['pixels']} pixels")
     c = result.checks
     if c.get("robust_residual_mm") is not None:
-        click.echo(f"checks      {100 * c['inlier_share']:.0f} % of the face on the scan, robust "
+        # quality.assess's shares: the visible face with scan under it, the part with the scan
+        # well in front (occluders), the inliers among the rest
+        click.echo(f"checks      {100 * c['partner_share']:.0f} % of the visible face on the scan "
+                   f"({100 * c['occluded_share']:.0f} % behind something, {100 * c['inlier_share']:.0f} % "
+                   f"of the rest within the inlier distance), robust "
                    f"residual {c['robust_residual_mm']:.2f} mm, face/smooth {c['face_to_smooth']:.2f}, "
                    f"ICP fitness {c['icp_fitness']:.2f}")
     from .fitting.quality import enrolment_refusal
@@ -518,7 +524,7 @@ def synth(output, model_path, seed, coefficients, hair_mm, smile_mm, clean, intr
         if k != KINECT_V1:
             _write_json(outputs["sidecar"], k.to_dict())
     p = truth["pose"]
-    click.echo(f"wrote {output} and {truth_path.name}: {model.name}, rotation "
+    click.echo(f"wrote {output} and {truth_path}: {model.name}, rotation "
                f"({', '.join(f'{a:+.1f}' for a in p['rotation_deg'])}) deg, nose tip at "
                f"{truth['landmarks_px'].get('nose_tip', [0, 0])[0]:.0f},"
                f"{truth['landmarks_px'].get('nose_tip', [0, 0])[1]:.0f} px")

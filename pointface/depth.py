@@ -122,7 +122,10 @@ def load_depth(path, intrinsics: Intrinsics | None = None, *, depth_scale: float
         points, size = read_cloud(path)
         if depth_scale is not None:
             points = points * (1000.0 / depth_scale)
-        raw, intrinsics = depth_from_points(points, size=size, intrinsics=intrinsics)
+        try:
+            raw, intrinsics = depth_from_points(points, size=size, intrinsics=intrinsics)
+        except InputError as exc:
+            raise InputError(f"{path}: {exc}") from None
     elif suffix == ".npy":
         raw = _read_npy(path)
     elif suffix == ".mat":

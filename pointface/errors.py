@@ -9,6 +9,10 @@ class InputError(PointfaceError):
     """A scan, an intrinsics file, a landmark file or an option value is unusable."""
 
 
+class ReferencePointError(InputError):
+    """A reference point (--landmarks) that cannot be used on its scan."""
+
+
 class ModelError(PointfaceError):
     """A morphable-model file is missing, malformed or not of a known layout."""
 

@@ -135,6 +135,8 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
     FPIR, and the probes answered "no face"; and one row per probe, fold and classifier (the gate's
     evidence is the score: higher is more like the claimed person; the whitened distance too;
     and how far the probe is pitched beyond its best match's enrolled frames, NaN without poses).
+    When `enrolled` takes every well-fitted frame, nothing is left to probe: known_probes is 0
+    and the known probes' rates are NaN (`pointface evaluate` refuses that with a message).
     """
     import pandas as pd
 

@@ -32,8 +32,8 @@ class OutputPlan:
                 continue
             path = Path(path)
             if path.suffix.lower() not in suffixes:
-                raise InputError(f"{path}: unknown file type for --{name.replace('_', '-')} "
-                                 f"(use {', '.join(suffixes)})")
+                what = "OUTPUT" if name == "output" else f"--{name.replace('_', '-')}"  # positional
+                raise InputError(f"{path}: unknown file type for {what} (use {', '.join(suffixes)})")
             folder = path.resolve().parent
             if not folder.is_dir():
                 raise InputError(f"{path}: the folder to write into does not exist")

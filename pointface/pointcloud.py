@@ -100,7 +100,30 @@ def depth_from_points(points, *, size: tuple[int, int] | None = None,
     depth = np.full((height, width), np.inf)
     np.minimum.at(depth, (uv[inside, 1], uv[inside, 0]), z[inside])  # the nearest point wins
     depth[np.isinf(depth)] = 0.0
+    empty = _empty_share(depth > 0)
+    if empty > MAX_EMPTY_SHARE:
+        # projected through a camera finer than the one that took it (a Kinect v2 cloud through
+        # the Kinect v1 preset): a sieve of points, on which no face would be found
+        raise InputError(f"the cloud's points are sparser than the camera's pixels: "
+                         f"{100 * empty:.0f} % of the pixels inside it are empty at fx {k.fx:g} "
+                         "px; give the camera it was taken with (--intrinsics, e.g. kinect-v2, or "
+                         "a sidecar)")
     return depth, Intrinsics(k.fx, k.fy, k.cx, k.cy, width, height)
+
+
+# Sensor clouds projected through their own camera leave holes of their own: 17 % inside the
+# outline for the PCL Kinect v1 frame, 12 % for a kinect2-faces crop and 24 % for a 512x424
+# frame made of one; the same Kinect v2 clouds through the Kinect v1 preset 63 % and 50 %.
+MAX_EMPTY_SHARE = 0.4
+
+
+def _empty_share(valid: np.ndarray) -> float:
+    """Share of empty pixels inside the outline of `valid` (its 2-pixel closing, eroded)."""
+    from scipy.ndimage import binary_closing, binary_erosion
+
+    inside = binary_erosion(binary_closing(valid, np.ones((3, 3), bool), iterations=2),
+                            np.ones((3, 3), bool))
+    return float(np.mean(~valid[inside])) if inside.any() else 0.0
 
 
 def cloud_intrinsics(path) -> Intrinsics | None:

@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -170,3 +171,48 @@ def test_enrol_refuses_and_identify_says_no_face_for_a_faceless_scan(runner, tmp
     assert out.exit_code == 3 and "no face" in out.output
     answer = json.loads((tmp_path / "o.json").read_text())[0]
     assert answer["person"] is None and answer["status"] != "ok"
+
+
+REAL_CROP = Path(__file__).resolve().parents[1] / "data" / "kinect2-faces" / "person01_07.png"
+
+
+def test_a_face_mostly_behind_the_scan_is_not_an_ok_fit(runner, tmp_path):
+    """A real crop back-projected 1.46x too large (wrong focal length) once fitted "ok": the
+    model lay behind half the scan and the rest fitted well."""
+    out = runner.invoke(cli, ["fit", str(REAL_CROP), "--intrinsics", "250,250,54.5,55.5",
+                              "--json", str(tmp_path / "f.json")])
+    assert out.exit_code == 3 and "behind the scan" in out.output, out.output
+    assert not (tmp_path / "f.json").exists()
+
+
+def test_fit_table_never_replaces_a_file_that_is_not_a_fit_table(runner, tmp_path):
+    mine = tmp_path / "mine.csv"
+    mine.write_text("a,b\n1,2\n")
+    out = runner.invoke(cli, ["fit", str(REAL_CROP), str(REAL_CROP), "--table", str(mine), "-q"])
+    assert out.exit_code == 2 and "not a pointface fit table" in out.output
+    assert mine.read_text() == "a,b\n1,2\n"
+
+
+def test_reference_points_that_miss_the_scan_name_their_file(runner, tmp_path):
+    points = tmp_path / "points.json"
+    points.write_text(json.dumps({"nose_tip": [900, 900]}))
+    out = runner.invoke(cli, ["fit", str(REAL_CROP), "--landmarks", str(points)])
+    assert out.exit_code == 2 and out.output.startswith(f"pointface: error: {points}: reference point")
+
+
+def test_an_unorganised_cloud_sparser_than_the_camera_is_bad_input_not_no_face(runner, tmp_path):
+    from pointface.camera import backproject, load_intrinsics_json, sidecar_path
+    from pointface.depth import load_depth
+
+    k = load_intrinsics_json(sidecar_path(REAL_CROP))
+    z = load_depth(REAL_CROP, k).depth_mm
+    v, u = np.nonzero(z > 0)
+    points = backproject(k, u.astype(float), v.astype(float), z[v, u])
+    header = (f"ply\nformat ascii 1.0\nelement vertex {len(points)}\nproperty float x\n"
+              "property float y\nproperty float z\nend_header\n")
+    cloud = tmp_path / "crop.ply"
+    cloud.write_text(header + "\n".join(f"{x:.2f} {y:.2f} {w:.2f}" for x, y, w in points) + "\n")
+    out = runner.invoke(cli, ["fit", str(cloud)])  # projected through the Kinect v1 preset
+    assert out.exit_code == 2 and str(cloud) in out.output and "sparser than the camera" in out.output
+    out = runner.invoke(cli, ["fit", str(cloud), "--intrinsics", "kinect-v2", "--json", "-"])
+    assert out.exit_code == 0 and json.loads(out.output)["status"] == "ok"

@@ -85,3 +85,15 @@ def test_open3d_geometry_out_and_library_defaults_match_the_cli(synthetic_scan, 
     mesh = fitted_triangle_mesh(result, procedural_model)
     assert len(result.to_open3d(procedural_model).triangles) == len(mesh.triangles)
     assert len(mesh.vertices) == procedural_model.n_vertices and mesh.has_vertex_normals()
+
+
+def test_a_fit_without_a_face_has_no_mesh_to_give(procedural_model):
+    from pointface import fit
+    from pointface.depth import DepthMap
+    from pointface.errors import FitFailed
+
+    wall = DepthMap(np.full((480, 640), 900.0), KINECT_V1)
+    result = fit(wall, procedural_model)
+    assert result.status == "no-face"
+    with pytest.raises(FitFailed, match="no fitted face"):
+        result.to_open3d(procedural_model)

@@ -615,3 +615,32 @@ def test_a_noisy_real_frame_is_refused_for_enrolment_but_identified(tmp_path):
     lines = {line.split(": ")[0]: line for line in out.output.splitlines()}
     assert out.exit_code == 0 and lines[noisy].endswith("too noisy to enrol")
     assert "too noisy" not in lines[clean]
+
+
+def test_a_gallery_finds_its_model_from_any_directory_and_checks_its_expressions(tmp_path, monkeypatch):
+    """The model is recorded by its absolute path (typed relative, it was lost from any other
+    directory), and a model with the same shape but other expressions is refused."""
+    from dataclasses import replace
+
+    from pointface.models import load_model
+    from pointface.models.export import write_layout
+
+    runner = CliRunner()
+    made, elsewhere = tmp_path / "made", tmp_path / "elsewhere"
+    made.mkdir()
+    elsewhere.mkdir()
+    face = load_model("default")
+    write_layout(face, made / "face.npz", "npz")
+    write_layout(replace(face, expression_basis=None, expression_sigma=None, expression_names=()),
+                 made / "neutral.npz", "npz")
+    for seed in range(3):
+        runner.invoke(cli, ["synth", str(made / f"a{seed}.png"), "--seed", str(seed)])
+    monkeypatch.chdir(made)
+    out = runner.invoke(cli, ["enrol", "alice", "a0.png", "a1.png", "--db", "g.sqlite", "--model", "face.npz"])
+    assert out.exit_code == 0, out.output
+    monkeypatch.chdir(elsewhere)
+    out = runner.invoke(cli, ["identify", str(made / "a2.png"), "--db", str(made / "g.sqlite")])
+    assert out.exit_code == 0 and "alice" in out.output, out.output
+    out = runner.invoke(cli, ["identify", str(made / "a2.png"), "--db", str(made / "g.sqlite"),
+                              "--model", str(made / "neutral.npz")])
+    assert out.exit_code == 2 and "expression_fingerprint" in out.output, out.output

@@ -12,7 +12,7 @@ import numpy as np
 
 from ..camera import backproject
 from ..depth import DepthMap
-from ..errors import InputError
+from ..errors import ReferencePointError
 from ..mesh import VertexNormals
 from ..models import MorphableModel
 from ..pose import Pose
@@ -56,7 +56,7 @@ class FitProblem:
         ox, oy = self.scan.offset
         for name, (u, v) in landmarks_px.items():
             if name not in self.model.landmarks:
-                raise InputError(f"reference point {name!r}: this model has no such landmark "
+                raise ReferencePointError(f"reference point {name!r}: this model has no such landmark "
                                  f"(it has {', '.join(sorted(self.model.landmarks))})")
             vertex = int(self.model.landmarks[name])
             position = int(np.searchsorted(self.crop, vertex))  # the crop's indices are sorted
@@ -67,7 +67,7 @@ class FitProblem:
             window = self.scan.depth_mm[max(cv - 2, 0):cv + 3, max(cu - 2, 0):cu + 3]
             window = window[window > 0]
             if not (0 <= cu < w and 0 <= cv < h) or window.size == 0:
-                raise InputError(f"reference point {name!r} at ({u:g}, {v:g}) has no depth in the "
+                raise ReferencePointError(f"reference point {name!r} at ({u:g}, {v:g}) has no depth in the "
                                  "face region")
             index.append(position)
             targets.append(backproject(self.scan.intrinsics, np.array([u - ox]), np.array([v - oy]),

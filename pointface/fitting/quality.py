@@ -29,6 +29,8 @@ class QualityLimits:
     min_inlier_share : of the visible inner-face vertices with scan depth under them and not
         hidden by an occluder
     min_partner_share : of the visible inner-face vertices, those with scan depth under them
+    max_occluded_share : of the visible inner-face vertices, those with the scan more than
+        inlier_mm in front of them (hair, a hand, or a face larger than the model can be)
     max_robust_residual_mm : 1.4826 x the median absolute point-to-plane residual of the inliers
     max_first_choice_residual_mm : the same limit for the localiser's best frontal hypothesis,
         the first fit of a frame (`assess(first_choice=True)`); later hypotheses and the profile
@@ -47,6 +49,12 @@ class QualityLimits:
     # at 2.83 mm (face/smooth 0.51). Session 13 split the limit (below).
     min_inlier_share: float = 0.6
     min_partner_share: float = 0.3
+    # Session 18: a real crop back-projected 1.46x too large (wrong intrinsics) fitted "ok" with
+    # 51 % of the face behind the scan and every other check passed: the part left over fitted
+    # well. On the 319 ok fits of kinect2-faces the share is 0.003-0.40 (median 0.15: hair and the
+    # Kinect v2's mixed returns at the face's edge), on 154 ok hard simulated fits 0-0.46 (one
+    # above 0.40: a hand over the nose, 2.3 mm RMSE).
+    max_occluded_share: float = 0.45
     max_robust_residual_mm: float = 2.5
     # Session 13: with today's other checks, 3.0 mm for every fit passed 3 more real fits
     # within 10 mm of the labelled nose (2.6-2.9 mm: noisier frames and open mouths), and, with
@@ -175,6 +183,11 @@ def assess(problem, pose: Pose, alpha, beta, icp_fitness: float, metrics: dict,
     if checks["partner_share"] < limits.min_partner_share:
         reasons.append(f"only {100 * checks['partner_share']:.0f} % of the face's visible vertices "
                        f"have scan depth under them (>= {100 * limits.min_partner_share:.0f} % needed)")
+    if checks["occluded_share"] > limits.max_occluded_share:
+        reasons.append(f"{100 * checks['occluded_share']:.0f} % of the face's visible vertices lie "
+                       f"behind the scan by more than {inlier_mm:.1f} mm (at most "
+                       f"{100 * limits.max_occluded_share:.0f} %): too little of the face confirms "
+                       "it (hair or a hand, or the scan larger than a face: its intrinsics?)")
     if checks["inlier_share"] < limits.min_inlier_share:
         reasons.append(f"only {100 * checks['inlier_share']:.0f} % of the face's visible, unoccluded "
                        f"vertices lie within {inlier_mm:.1f} mm of the scan "

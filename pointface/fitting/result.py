@@ -139,8 +139,17 @@ class FitResult:
         })
 
     def to_open3d(self, model):
-        """The fitted instance as an Open3D TriangleMesh (camera frame, mm, vertex normals)."""
+        """The fitted instance as an Open3D TriangleMesh (camera frame, mm, vertex normals).
+        FitFailed for a fit that found no face (it has no pose nor shape to show); an
+        implausible fit has both and is shown as fitted."""
         from .fit import fitted_triangle_mesh
+
+        from .quality import STATUS_NO_FACE
+
+        if self.status == STATUS_NO_FACE:
+            from ..errors import FitFailed
+
+            raise FitFailed(f"{self.scan or 'scan'}: no fitted face to show ({describe_failure(self)})")
 
         return fitted_triangle_mesh(self, model)
 

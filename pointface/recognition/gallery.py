@@ -53,7 +53,7 @@ CREATE TABLE IF NOT EXISTS identifiers (
 """
 # The settings a gallery records at its first enrolment and checks every later fit against.
 SETTING_KEYS = ("model_path", "model_fingerprint", "method", "components", "band", "intrinsics",
-                "model_landmarks", "identity", "surface_version")
+                "model_landmarks", "identity", "surface_version", "expression_fingerprint")
 # Added to `scans` after the first layout: (name, declaration); a gallery opened for writing
 # gains those it lacks, one opened read-only reads them as empty.
 ADDED_COLUMNS = (("expression", "TEXT NOT NULL DEFAULT '[]'"),
@@ -345,8 +345,10 @@ class Gallery:
             self._check_surface_version(settings["surface_version"])
         for key, option in (("method", "--method"), ("components", "--components"),
                             ("band", "--band/--near/--far"), ("intrinsics", "--intrinsics"),
-                            ("model_landmarks", "--model-landmarks")):
-            if key in stored and key in settings and stored[key] != settings[key]:
+                            ("model_landmarks", "--model-landmarks"),
+                            # recorded since session 18; older galleries are not checked for it
+                            ("expression_fingerprint", "--model")):
+            if key in stored and key in settings and not _same_setting(stored[key], settings[key]):
                 raise GalleryError(f"{self.path}: the gallery's fits were made with {key} "
                                    f"{stored[key]}, not {settings[key]}; leave {option} out to use "
                                    f"the gallery's")
@@ -664,3 +666,14 @@ def _quality(raw, where) -> float:
     if isinstance(raw, (int, float)) and math.isfinite(raw) and 0 < raw <= 1:
         return float(raw)
     raise GalleryError(f"{where} not a weight in (0, 1]")
+
+
+def _same_setting(stored, given) -> bool:
+    """Equal, or two names of one file (galleries record files by absolute path; older ones as
+    typed, relative to where they were made)."""
+    if stored == given:
+        return True
+    try:
+        return isinstance(stored, str) and isinstance(given, str) and os.path.samefile(stored, given)
+    except OSError:
+        return False

@@ -45,7 +45,12 @@ class Acquisition:
         from ..models import ModelSpec
 
         stored = gallery.settings()
+        # A gallery is used from other directories than the one it was made in: the files it
+        # records are recorded by their absolute paths.
         model_path = self.model_path or stored.get("model_path") or "default"
+        if self.model_path:
+            model_path = (ModelSpec(absolute_if_file(model_path.path), absolute_if_file(model_path.landmarks))
+                          if isinstance(model_path, ModelSpec) else absolute_if_file(model_path))
         if not isinstance(model_path, ModelSpec) and stored.get("model_landmarks") and not self.model_path:
             model_path = ModelSpec(str(model_path), stored["model_landmarks"])
         landmarks = model_path.landmarks if isinstance(model_path, ModelSpec) else None
@@ -60,7 +65,8 @@ class Acquisition:
                                       depth_scale=self.depth_scale)
         band = "auto" if near is None and far is None else [near, far]
         stored_intrinsics = stored.get("intrinsics")
-        intrinsics = self.intrinsics or (None if stored_intrinsics in (None, "auto") else stored_intrinsics)
+        intrinsics = absolute_if_file(self.intrinsics) or (
+            None if stored_intrinsics in (None, "auto") else stored_intrinsics)
         settings = {"model_path": str(getattr(model_path, "path", model_path)), "method": method,
                     "components": int(components), "band": band, "intrinsics": intrinsics or "auto",
                     "model_landmarks": landmarks, "identity": self.identity or gallery.identity()}
@@ -72,6 +78,14 @@ class Acquisition:
             raise InputError("a gallery that compares shape coefficients needs --components of "
                              "at least 1")
         return model_path, options, preprocessing, settings, intrinsics
+
+
+def absolute_if_file(spec):
+    """`spec` (a model, landmark or intrinsics option) as an absolute path when it names an
+    existing file or folder; anything else (a preset name, "default", None) as it is."""
+    if isinstance(spec, str) and spec and os.path.exists(spec):
+        return str(Path(spec).resolve())
+    return spec
 
 
 @dataclass
@@ -166,10 +180,13 @@ def _with_pose_note(answer: ProbeAnswer, gallery: Gallery, enrolled: dict) -> Pr
 
 def _model_and_settings(gallery, acquisition):
     from ..models import load_model
+    from ..models.conform import check_fittable
 
     model_path, options, preprocessing, settings, intrinsics = acquisition.resolved(gallery)
     model = load_model(model_path)
+    check_fittable(model)
     settings["model_fingerprint"] = model.fingerprint
+    settings["expression_fingerprint"] = model.expression_fingerprint
     gallery.check_settings(settings)
     return model, model_path, options, preprocessing, settings, intrinsics
 
