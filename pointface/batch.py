@@ -138,17 +138,16 @@ def fit_to_table(paths, table, model_path="default", options=None, *, intrinsics
     from .dataset import fit_row
     from .depth import Preprocessing
     from .fitting import FitOptions
-    from .pipeline import fit_many
+    from .pipeline import checked_model, fit_many
 
     table = Path(table)
     check_table_path(table)
     paths = [Path(p) for p in paths]
     options = (options or FitOptions()).resolved()
     previous = read_rows(table) if resume else []
+    model = checked_model(model_path)  # before the journal: a refused model leaves no file
     if previous:
-        from .models import load_model
-
-        mismatch = resume_mismatch(previous, options, load_model(model_path))
+        mismatch = resume_mismatch(previous, options, model)
         if mismatch:
             raise InputError(f"{table}: {mismatch}: resume with the settings it was made "
                              f"with, or write another table")

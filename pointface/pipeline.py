@@ -75,7 +75,10 @@ def fit_many(paths, model_path, options: FitOptions, *, intrinsics_spec, preproc
     """Fit several scan files, in `workers` processes when > 1, or on a Dask cluster
     (`scheduler`: "tcp://host:8786" or "local:N"; see `dask_client`). Returns a list of
     (path, FitResult or None, error message or None) in the order of `paths`; a FitResult may
-    still say that no face was found (`result.ok`). `on_done` gets each item as it finishes.
+    still say that no face was found (`result.ok`); a scan that cannot be read comes back with
+    its error message. The model is checked here first (`checked_model`): ModelError, before
+    any scan is fitted, when it does not load or no face can be fitted with it. `on_done` gets
+    each item as it finishes.
 
     Each job carries the file's path and the settings only (a few hundred bytes); every worker
     process loads the model once (`_cached_model`) however many scans it fits. On a cluster the
@@ -85,10 +88,8 @@ def fit_many(paths, model_path, options: FitOptions, *, intrinsics_spec, preproc
     usual `if __name__ == "__main__":` guard."""
     jobs = [(str(p), model_path, options, intrinsics_spec, preprocessing) for p in paths]
     results = [None] * len(jobs)
-    if jobs and not scheduler:  # a model no scan can fit is one error, not one per scan
-        from .models.conform import check_fittable
-
-        check_fittable(_cached_model(model_path))
+    if jobs:  # a model no scan can fit is one error, not one per scan
+        checked_model(model_path)
     if scheduler and jobs:
         from dask.distributed import as_completed
 
@@ -193,6 +194,17 @@ def _fit_job(job):
         return path, result, None
     except PointfaceError as exc:
         return path, None, str(exc)
+
+
+def checked_model(model_path):
+    """The model a batch fits, loaded once per process; ModelError (one line) when it does not
+    load or no face can be fitted with it (`models.conform.check_fittable`). A batch on a Dask
+    cluster needs the model readable here too."""
+    from .models.conform import check_fittable
+
+    model = _cached_model(model_path)
+    check_fittable(model)
+    return model
 
 
 @lru_cache(maxsize=2)

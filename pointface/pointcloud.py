@@ -106,8 +106,9 @@ def depth_from_points(points, *, size: tuple[int, int] | None = None,
         # the Kinect v1 preset): a sieve of points, on which no face would be found
         raise InputError(f"the cloud's points are sparser than the camera's pixels: "
                          f"{100 * empty:.0f} % of the pixels inside it are empty at fx {k.fx:g} "
-                         "px; give the camera it was taken with (--intrinsics, e.g. kinect-v2, or "
-                         "a sidecar)")
+                         "px; give a camera no finer than its points (--intrinsics or a sidecar: "
+                         "the one it was taken with, e.g. kinect-v2, or a smaller focal length "
+                         "for a thinned cloud)")
     return depth, Intrinsics(k.fx, k.fy, k.cx, k.cy, width, height)
 
 

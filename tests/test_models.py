@@ -76,6 +76,24 @@ def test_statismo_written_layout(tmp_path):
     assert m.triangles.shape == (2, 3) and _orthonormal(m)
 
 
+@pytest.mark.parametrize("k", [1, 3])
+def test_statismo_0_8_scaled_basis_counts_its_sigmas_once_and_0_9_reads_the_formula(tmp_path, k):
+    rng = np.random.default_rng(1)
+    n = 30
+    q, _ = np.linalg.qr(rng.normal(size=(3 * n, k)))
+    variance = np.array([16.0, 4.0, 1.0][:k])
+    for minor, expected in ((8, np.sqrt(variance)), (9, variance)):
+        path = tmp_path / f"m{minor}.h5"
+        with h5py.File(path, "w") as f:
+            f["shape/model/mean"] = rng.normal(0, 40, 3 * n).astype(np.float32)
+            f["shape/model/pcaBasis"] = (q * np.sqrt(variance)).astype(np.float32)  # U sqrt(var)
+            f["shape/model/pcaVariance"] = variance.astype(np.float32)
+            f["shape/representer/cells"] = np.array([[0, 1, 2], [1, 2, 3]], np.int32).T
+            f["version/majorVersion"], f["version/minorVersion"] = 0, minor
+        # 0.8: the lengths are the sigmas; 0.9 means mean + basis (alpha sqrt(var)): sigma = var
+        np.testing.assert_allclose(load_model(path).sigma, expected, rtol=1e-5)
+
+
 @pytest.mark.parametrize("name", ["random-l4.h5", "random-momo.h5"])
 def test_statismo_fixtures(name):
     if not STATISMO.exists():
@@ -247,3 +265,20 @@ def test_a_model_that_cannot_fit_a_face_is_refused_by_fit_but_still_described(tm
         model = load_model(path)  # loads (`pointface model info` shows it, with the note)
         with pytest.raises(ModelError, match=message):
             fit(depth, model)
+
+
+def test_a_batch_with_a_model_no_face_fits_leaves_no_file(tmp_path):
+    from click.testing import CliRunner
+
+    from pointface.cli import cli
+    from pointface.models.export import write_layout
+
+    face = load_model("default")
+    tiny = write_layout(replace(face, mean=face.mean * 0.02, sigma=face.sigma * 0.02), tmp_path / "tiny.npz", "npz")
+    scans = [str(tmp_path / f"s{i}.png") for i in range(2)]
+    for i, scan in enumerate(scans):
+        CliRunner().invoke(cli, ["synth", scan, "--seed", str(i)])
+    before = set(tmp_path.iterdir())
+    out = CliRunner().invoke(cli, ["fit", *scans, "--table", str(tmp_path / "t.csv"), "--model", str(tiny)])
+    assert out.exit_code == 2 and "size in no unit" in out.output and out.output.count("\n") == 1
+    assert set(tmp_path.iterdir()) == before  # no table, no journal

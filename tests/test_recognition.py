@@ -643,4 +643,15 @@ def test_a_gallery_finds_its_model_from_any_directory_and_checks_its_expressions
     assert out.exit_code == 0 and "alice" in out.output, out.output
     out = runner.invoke(cli, ["identify", str(made / "a2.png"), "--db", str(made / "g.sqlite"),
                               "--model", str(made / "neutral.npz")])
-    assert out.exit_code == 2 and "expression_fingerprint" in out.output, out.output
+    assert out.exit_code == 2 and "expressions differ" in out.output, out.output
+
+
+def test_option_names_stay_names_when_a_folder_is_called_like_them(tmp_path, monkeypatch):
+    from pointface.recognition.workflow import Acquisition, _GalleryNotCreated
+
+    for name in ("kinect-v2", "default"):
+        (tmp_path / name).mkdir()
+    monkeypatch.chdir(tmp_path)
+    model_path, _, _, settings, intrinsics = Acquisition(
+        model_path="default", intrinsics="kinect-v2").resolved(_GalleryNotCreated())
+    assert (model_path, settings["model_path"], intrinsics) == ("default", "default", "kinect-v2")

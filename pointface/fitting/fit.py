@@ -32,7 +32,9 @@ def fit(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOptions
     range_mm : depth range for the relative error delta_r (a fixed band's far - near); None:
         the face region's own depth span
     progress : optional callable(stage: str, steps_done: int, stage_total: int)
-    Returns a FitResult whatever happened: check `result.ok` (or call `raise_for_status()`);
+    Returns a FitResult whatever happened on the scan: check `result.ok` (or call
+    `raise_for_status()`); raises ModelError first for a model no face can be fitted with
+    (`models.conform.check_fittable`: a face's size in no unit, components that move nothing);
     `status` is "ok", "no-face" (nothing verified as a face: no pose, no coefficients) or
     "implausible" (fitted, but failing a check in `quality.py`), with `reasons`.
     `timings["fit_s"]` is localisation and fit, without loading or output.

@@ -67,6 +67,15 @@ class MorphableModel:
         return h.hexdigest()[:16]
 
     @cached_property
+    def largest_component_mm(self) -> float:
+        """The largest coordinate change any vertex makes for one sigma of any shape component
+        (0 without components); once per model (the basis is not copied)."""
+        if not self.n_components:
+            return 0.0
+        b = self.basis
+        return float((np.maximum(b.max(axis=0), -b.min(axis=0)) * self.sigma).max())
+
+    @cached_property
     def expression_fingerprint(self) -> str:
         """The same for the expression part ("none" without one): `fingerprint` predates it and
         is kept as it is (galleries and fit tables record it), so a model's expressions are
@@ -198,25 +207,24 @@ def with_default_regions(model: MorphableModel) -> MorphableModel:
     return replace(model, regions=regions)
 
 
-def orthonormalise(basis: np.ndarray, sigma: np.ndarray, source: str) -> tuple[np.ndarray, np.ndarray, str | None]:
+def orthonormalise(basis: np.ndarray, sigma: np.ndarray, source: str, *,
+                   lengths_are_sigmas: bool = False) -> tuple[np.ndarray, np.ndarray, str | None]:
     """Columns of unit length, with the file's meaning kept: (basis, sigma, a note or None).
 
-    The layouts mean instance = mean + basis (alpha * sigma). A basis whose columns are not of
-    unit length is read that way (each column's length moves into its sigma), except a basis
-    whose column lengths are the sigmas themselves, in proportion (statismo 0.8 stored
-    U * sqrt(variance) beside the variances): there the file's sigmas stay and the lengths go,
-    or every component would count its standard deviation twice."""
+    The layouts mean instance = mean + basis (alpha * sigma), so a basis whose columns are not
+    of unit length is read that way: each column's length moves into its sigma. A statismo 0.8
+    file stored U * sqrt(variance) beside the variances (`lengths_are_sigmas`, from its version):
+    there the file's sigmas stay and the lengths go, or every component would count its
+    standard deviation twice."""
     norms = np.linalg.norm(basis, axis=0)
     if np.any(norms == 0):
         from ..errors import ModelError
         raise ModelError(f"{source}: basis has an all-zero component")
     if np.allclose(norms, 1.0, atol=1e-3):
         return basis, sigma, None
-    ratio = norms / sigma
-    if len(norms) > 1 and np.allclose(ratio, ratio[0], rtol=1e-2):
-        return basis / norms, sigma, ("basis: its columns' lengths are the standard deviations "
-                                      "(a scaled basis, as statismo 0.8 wrote); made unit, the "
-                                      "file's standard deviations kept")
+    if lengths_are_sigmas:
+        return basis / norms, sigma, ("basis: scaled by the standard deviations (statismo 0.8's "
+                                      "layout); made unit, the file's standard deviations kept")
     return basis / norms, sigma * norms, ("basis: its columns are not of unit length; read as the "
                                           "layout says (basis x standard deviations), each column's "
                                           "length moved into its standard deviation")

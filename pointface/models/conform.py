@@ -107,7 +107,7 @@ def unfit_for_faces(model) -> str | None:
         return (f"the mean face is {extent:.4g} mm across, a face's size in no unit "
                 f"({FACE_EXTENT_MM[0]:g}-{FACE_EXTENT_MM[1]:g} mm): not a face model this can fit")
     if model.n_components:
-        moves = float((np.abs(model.basis).max(axis=0) * model.sigma).max())
+        moves = model.largest_component_mm
         if moves < MIN_COMPONENT_MM:
             return (f"no component moves a vertex by {MIN_COMPONENT_MM:g} mm at one standard "
                     f"deviation (at most {moves:.2g} mm): check its basis and standard deviations")

@@ -75,7 +75,11 @@ def _pca(f, group: str, path: Path):
                          f"{basis.shape}, pcaVariance {variance.shape}")
     if (variance < 0).any():
         raise ModelError(f"{path}: /{group}/model/pcaVariance has negative variances")
-    basis, sigma, note = orthonormalise(basis, np.sqrt(variance), str(path))
+    # statismo before 0.9 stored the basis scaled by sqrt(variance) (FORMATS.md)
+    version = tuple(int(np.asarray(f[f"version/{k}"])) if f"version/{k}" in f else -1
+                    for k in ("majorVersion", "minorVersion"))
+    basis, sigma, note = orthonormalise(basis, np.sqrt(variance), str(path),
+                                        lengths_are_sigmas=(0, 0) <= version < (0, 9))
     return mean, basis, sigma, note
 
 

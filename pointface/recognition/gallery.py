@@ -345,13 +345,20 @@ class Gallery:
             self._check_surface_version(settings["surface_version"])
         for key, option in (("method", "--method"), ("components", "--components"),
                             ("band", "--band/--near/--far"), ("intrinsics", "--intrinsics"),
-                            ("model_landmarks", "--model-landmarks"),
-                            # recorded since session 18; older galleries are not checked for it
-                            ("expression_fingerprint", "--model")):
+                            ("model_landmarks", "--model-landmarks")):
             if key in stored and key in settings and not _same_setting(stored[key], settings[key]):
                 raise GalleryError(f"{self.path}: the gallery's fits were made with {key} "
                                    f"{stored[key]}, not {settings[key]}; leave {option} out to use "
                                    f"the gallery's")
+        # recorded since session 18 (None in galleries, and settings of library callers, made
+        # without it): the shape fingerprint above does not see a model's expressions
+        expressions = stored.get("expression_fingerprint"), settings.get("expression_fingerprint")
+        if None not in expressions and expressions[0] != expressions[1]:
+            raise GalleryError(f"{self.path}: the gallery's fits were made with a model whose "
+                               f"expressions differ from {settings.get('model_path')}'s (fingerprints "
+                               f"{stored['expression_fingerprint']} and "
+                               f"{settings.get('expression_fingerprint')}): use the gallery's model, "
+                               f"{stored['model_path']}")
 
     # ---- writing --------------------------------------------------------------------------
     def enrol(self, person: str, fits: list, settings: dict) -> tuple[int, list]:

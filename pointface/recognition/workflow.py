@@ -42,15 +42,18 @@ class Acquisition:
         from ..depth import Preprocessing
         from ..fitting import DEFAULT_METHOD, FitOptions, default_components
 
-        from ..models import ModelSpec
+        from ..camera import PRESETS
+        from ..models import DEFAULT_MODEL, PROCEDURAL_MODEL, ModelSpec
 
         stored = gallery.settings()
         # A gallery is used from other directories than the one it was made in: the files it
         # records are recorded by their absolute paths.
         model_path = self.model_path or stored.get("model_path") or "default"
         if self.model_path:
-            model_path = (ModelSpec(absolute_if_file(model_path.path), absolute_if_file(model_path.landmarks))
-                          if isinstance(model_path, ModelSpec) else absolute_if_file(model_path))
+            path = getattr(model_path, "path", model_path)
+            path = path if path in (DEFAULT_MODEL, PROCEDURAL_MODEL) else absolute_if_file(path, folder=True)
+            model_path = (ModelSpec(path, absolute_if_file(model_path.landmarks))
+                          if isinstance(model_path, ModelSpec) else path)
         if not isinstance(model_path, ModelSpec) and stored.get("model_landmarks") and not self.model_path:
             model_path = ModelSpec(str(model_path), stored["model_landmarks"])
         landmarks = model_path.landmarks if isinstance(model_path, ModelSpec) else None
@@ -65,7 +68,8 @@ class Acquisition:
                                       depth_scale=self.depth_scale)
         band = "auto" if near is None and far is None else [near, far]
         stored_intrinsics = stored.get("intrinsics")
-        intrinsics = absolute_if_file(self.intrinsics) or (
+        given = self.intrinsics if self.intrinsics in PRESETS else absolute_if_file(self.intrinsics)
+        intrinsics = given or (
             None if stored_intrinsics in (None, "auto") else stored_intrinsics)
         settings = {"model_path": str(getattr(model_path, "path", model_path)), "method": method,
                     "components": int(components), "band": band, "intrinsics": intrinsics or "auto",
@@ -80,10 +84,11 @@ class Acquisition:
         return model_path, options, preprocessing, settings, intrinsics
 
 
-def absolute_if_file(spec):
+def absolute_if_file(spec, *, folder: bool = False):
     """`spec` (a model, landmark or intrinsics option) as an absolute path when it names an
-    existing file or folder; anything else (a preset name, "default", None) as it is."""
-    if isinstance(spec, str) and spec and os.path.exists(spec):
+    existing file (or, with `folder`, a folder: an ICT-FaceKit model); anything else (numbers,
+    None) as it is. Callers keep the names they know (presets, "default") out of it."""
+    if isinstance(spec, str) and spec and (os.path.isfile(spec) or (folder and os.path.isdir(spec))):
         return str(Path(spec).resolve())
     return spec
 
