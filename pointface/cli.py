@@ -10,6 +10,7 @@ from .threads import single_threaded_defaults
 single_threaded_defaults()  # before numpy or Open3D load: see threads.py
 
 import json  # noqa: E402
+import math  # noqa: E402
 import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -285,14 +286,15 @@ def fit(scans, model_path, intrinsics, method, components, near, far, band, roi,
                    scheduler=scheduler, quiet=quiet)
         return
     scan = paths[0]
-    from .camera import resolve_intrinsics
+    from .camera import resolve_intrinsics, sidecar_path
     from .models import load_model
     from .pipeline import fit_file, load_landmarks
 
     from .outputs import FIGURE, JSON, MESH, OutputPlan
     from .safeio import regular_file
 
-    outputs = OutputPlan(json=(json_path, JSON), mesh=(mesh, MESH), plot=(plot, FIGURE))
+    outputs = OutputPlan(json=(json_path, JSON), mesh=(mesh, MESH), plot=(plot, FIGURE),
+                         inputs=(scan, sidecar_path(scan), landmarks))
     regular_file(scan, "depth map file")
     k, k_source = resolve_intrinsics(intrinsics, scan)
     model = load_model(model_path)
@@ -637,6 +639,9 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
 
     import os
 
+    if os.path.isfile(person):  # `pointface enrol scans/alice/*.png`: the name forgotten
+        raise PointfaceError(f"{printable(person)}: is a file, not a person's name: PERSON comes "
+                             "first (pointface enrol alice scans/alice/*.png)")
     scans = expand_scans(scans)  # folders and patterns as `fit` takes them
     if not scans:
         raise PointfaceError("no scans matched")
@@ -741,10 +746,15 @@ def identify(probes, db_path, model_path, intrinsics, method, components, near, 
 
     from .batch import expand_scans
 
-    outputs = OutputPlan(json=(json_path, JSON))
+    if threshold is not None and not math.isfinite(threshold):
+        raise PointfaceError(f"--threshold {threshold}: must be a finite number")
     probes = expand_scans(probes)  # folders and patterns as `fit` takes them
     if not probes:
         raise PointfaceError("no scans matched")
+    from .camera import sidecar_path
+
+    outputs = OutputPlan(json=(json_path, JSON),
+                         inputs=[*probes, *(sidecar_path(Path(p)) for p in probes)])
     gallery = _open_gallery(db_path, readonly=None)
     bar = _bar(len(probes), "identify", quiet)
     try:
@@ -773,7 +783,7 @@ def identify(probes, db_path, model_path, intrinsics, method, components, near, 
             for note in answer.notes:
                 click.echo(f"  note: {note}")
     readable = [a.to_dict() for a in answers if a.status != "error"]
-    if json_path:
+    if json_path and readable:  # bad input only (every probe unreadable): no output file
         if to_stdout:
             from .fitting.result import finite
 

@@ -25,12 +25,18 @@ class OutputPlan:
     """Planned outputs: `OutputPlan(json=(path, JSON), plot=(path, FIGURE))`; None paths and
     "-" (standard output) are left out. Use as a context manager; `plan[name]` is where to write."""
 
-    def __init__(self, **outputs):
+    def __init__(self, *, inputs=(), **outputs):
+        """`inputs`: the files the command reads (a scan, its sidecar, a landmark file); an
+        output naming one of them is refused (a plot written over its own scan lost the scan)."""
         self.targets, self.temporary = {}, {}
+        read = [Path(p).resolve() for p in inputs if p is not None]
         for name, (path, suffixes) in outputs.items():
             if path is None or str(path) == "-":
                 continue
             path = Path(path)
+            if path.resolve() in read:
+                raise InputError(f"{path}: is one of this command's inputs; choose another name "
+                                 "for the output")
             if path.suffix.lower() not in suffixes:
                 what = "OUTPUT" if name == "output" else f"--{name.replace('_', '-')}"  # positional
                 raise InputError(f"{path}: unknown file type for {what} (use {', '.join(suffixes)})")

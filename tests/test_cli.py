@@ -216,3 +216,28 @@ def test_an_unorganised_cloud_sparser_than_the_camera_is_bad_input_not_no_face(r
     assert out.exit_code == 2 and str(cloud) in out.output and "sparser than the camera" in out.output
     out = runner.invoke(cli, ["fit", str(cloud), "--intrinsics", "kinect-v2", "--json", "-"])
     assert out.exit_code == 0 and json.loads(out.output)["status"] == "ok"
+
+
+def test_no_output_is_written_over_an_input(runner, tmp_path):
+    import shutil
+
+    scan = tmp_path / "scan.png"
+    shutil.copy(REAL_CROP, scan)
+    shutil.copy(REAL_CROP.with_name("person01_07.intrinsics.json"), tmp_path / "scan.intrinsics.json")
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    for option, target in (("--plot", scan), ("--json", tmp_path / "scan.intrinsics.json")):
+        out = runner.invoke(cli, ["fit", str(scan), option, str(target)])
+        assert out.exit_code == 2 and "one of this command's inputs" in out.output, out.output
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+
+
+def test_enrol_without_a_name_and_identify_bad_input_write_nothing(runner, tmp_path):
+    db = tmp_path / "g.sqlite"
+    out = runner.invoke(cli, ["enrol", str(REAL_CROP), str(REAL_CROP), "--db", str(db)])
+    assert out.exit_code == 2 and "not a person's name" in out.output and not db.exists()
+    runner.invoke(cli, ["enrol", "alice", str(REAL_CROP), "--db", str(db), "-q"])
+    out = runner.invoke(cli, ["identify", str(tmp_path / "missing.png"), "--db", str(db),
+                              "--json", str(tmp_path / "j.json")])
+    assert out.exit_code == 2 and not (tmp_path / "j.json").exists()
+    out = runner.invoke(cli, ["identify", str(REAL_CROP), "--db", str(db), "--threshold", "nan"])
+    assert out.exit_code == 2 and "finite" in out.output
