@@ -56,8 +56,8 @@ class FitProblem:
         ox, oy = self.scan.offset
         for name, (u, v) in landmarks_px.items():
             if name not in self.model.landmarks:
-                raise ReferencePointError(f"reference point {name!r}: this model has no such landmark "
-                                 f"(it has {', '.join(sorted(self.model.landmarks))})")
+                raise ReferencePointError(f"reference point {name!r}: this model has no such "
+                                          f"landmark (it has {', '.join(sorted(self.model.landmarks))})")
             vertex = int(self.model.landmarks[name])
             position = int(np.searchsorted(self.crop, vertex))  # the crop's indices are sorted
             if position == len(self.crop) or self.crop[position] != vertex:
@@ -67,8 +67,8 @@ class FitProblem:
             window = self.scan.depth_mm[max(cv - 2, 0):cv + 3, max(cu - 2, 0):cu + 3]
             window = window[window > 0]
             if not (0 <= cu < w and 0 <= cv < h) or window.size == 0:
-                raise ReferencePointError(f"reference point {name!r} at ({u:g}, {v:g}) has no depth in the "
-                                 "face region")
+                raise ReferencePointError(f"reference point {name!r} at ({u:g}, {v:g}) has no "
+                                          "depth in the face region")
             index.append(position)
             targets.append(backproject(self.scan.intrinsics, np.array([u - ox]), np.array([v - oy]),
                                        np.array([np.median(window)]))[0])

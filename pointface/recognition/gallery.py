@@ -356,8 +356,7 @@ class Gallery:
         if None not in expressions and expressions[0] != expressions[1]:
             raise GalleryError(f"{self.path}: the gallery's fits were made with a model whose "
                                f"expressions differ from {settings.get('model_path')}'s (fingerprints "
-                               f"{stored['expression_fingerprint']} and "
-                               f"{settings.get('expression_fingerprint')}): use the gallery's model, "
+                               f"{expressions[0]} and {expressions[1]}): use the gallery's model, "
                                f"{stored['model_path']}")
 
     # ---- writing --------------------------------------------------------------------------

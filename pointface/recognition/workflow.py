@@ -184,12 +184,10 @@ def _with_pose_note(answer: ProbeAnswer, gallery: Gallery, enrolled: dict) -> Pr
 
 
 def _model_and_settings(gallery, acquisition):
-    from ..models import load_model
-    from ..models.conform import check_fittable
+    from ..pipeline import checked_model
 
     model_path, options, preprocessing, settings, intrinsics = acquisition.resolved(gallery)
-    model = load_model(model_path)
-    check_fittable(model)
+    model = checked_model(model_path)  # the same load the fits of this process reuse
     settings["model_fingerprint"] = model.fingerprint
     settings["expression_fingerprint"] = model.expression_fingerprint
     gallery.check_settings(settings)
