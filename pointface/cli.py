@@ -234,7 +234,7 @@ def cli():
 @click.option("--scheduler", metavar="ADDRESS", default=None,
               help="Many scans: fit on a Dask cluster (tcp://host:8786, or local:N for N local "
                    "worker processes; needs pip install 'pointface[dask]').")
-@click.option("-q", "--quiet", is_flag=True, help="No progress bars and no summary.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bars and no summary (each scan's result line stays).")
 def fit(scans, model_path, intrinsics, method, components, near, far, band, roi, median,
         depth_scale, seed, expression, landmarks, landmark_weight, evaluations, json_path, mesh, plot,
         keep_failed, table_path, resume, person_from_folder, workers, scheduler, quiet):
@@ -634,11 +634,12 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
       pointface enrol bob bob1.png bob2.png --db team.sqlite --workers 2
     """
     from .batch import expand_scans
-    from .recognition.gallery import printable
+    from .recognition.gallery import check_person_name, printable
     from .recognition.workflow import POSE_NOTE_DEG, enrol_files
 
     import os
 
+    check_person_name(person)  # before a new gallery is created for no one
     if os.path.isfile(person):  # `pointface enrol scans/alice/*.png`: the name forgotten
         raise PointfaceError(f"{printable(person)}: is a file, not a person's name: PERSON comes "
                              "first (pointface enrol alice scans/alice/*.png)")
@@ -884,8 +885,9 @@ def gallery_remove(person, db_path):
 @click.argument("output", type=click.Path(dir_okay=False, path_type=Path))
 @_db_option
 def gallery_export(output, db_path):
-    """Write every enrolled scan as a CSV row: person, file, quality, pose, coefficients a1..aN,
-    expression e1..eM and identity surface s1..sC.
+    """Write every enrolled scan as a CSV row: person, path, sha256, quality, method,
+    fitted_at, rmse_mm, rotation_x_deg..rotation_z_deg, coefficients a1..aN, expression e1..eM
+    and identity surface s1..sC. An empty gallery gives the header of the fixed columns.
 
     \b
     Example:

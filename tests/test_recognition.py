@@ -278,6 +278,37 @@ def test_a_foreign_database_is_refused_untouched(tmp_path):
         Gallery(bad)
 
 
+def test_a_gallery_this_user_cannot_write_is_called_read_only_and_still_read(tmp_path, monkeypatch):
+    g = Gallery(tmp_path / "g.sqlite")
+    g.enrol("alice", [("a.png", "h1", _result([1, 2, 3]))], SETTINGS)
+    g.close()
+    import pointface.recognition.gallery as gallery_module
+
+    real_access = gallery_module.os.access
+    # as root every file is writable: pretend to be a user the file's mode keeps out
+    monkeypatch.setattr(gallery_module.os, "access",
+                        lambda path, mode: False if mode & gallery_module.os.W_OK else real_access(path, mode))
+    out = CliRunner().invoke(cli, ["gallery", "remove", "alice", "--db", str(tmp_path / "g.sqlite")])
+    assert out.exit_code == 2 and out.output.count("\n") == 1
+    assert "g.sqlite: the gallery is read-only here" in out.output
+    assert [p for p, _ in Gallery(tmp_path / "g.sqlite", readonly=True).people()] == ["alice"]
+
+
+def test_enrolling_no_one_creates_no_gallery_and_an_empty_export_has_a_header(tmp_path):
+    out = CliRunner().invoke(cli, ["enrol", " ", "x.png", "--db", str(tmp_path / "g.sqlite")])
+    assert out.exit_code == 2 and "non-empty name" in out.output
+    assert not list(tmp_path.iterdir())
+    g = Gallery(tmp_path / "g.sqlite")
+    g.enrol("alice", [("a.png", "h1", _result([1, 2, 3]))], SETTINGS)
+    g.remove("alice")
+    out = CliRunner().invoke(cli, ["gallery", "export", str(tmp_path / "fits.csv"), "--db", str(tmp_path / "g.sqlite")])
+    assert out.exit_code == 0
+    import pandas as pd
+
+    table = pd.read_csv(tmp_path / "fits.csv")
+    assert len(table) == 0 and list(table.columns[:3]) == ["person", "path", "sha256"]
+
+
 def test_a_pointface_01_gallery_keeps_its_fits_and_loses_its_pickles(tmp_path):
     path = tmp_path / "old.sqlite"
     db = sqlite3.connect(path)

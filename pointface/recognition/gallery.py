@@ -61,6 +61,9 @@ ADDED_COLUMNS = (("expression", "TEXT NOT NULL DEFAULT '[]'"),
                  ("camera_source", "TEXT NOT NULL DEFAULT ''"),
                  ("surface", "TEXT NOT NULL DEFAULT '[]'"))
 BUSY_TIMEOUT_S = 30.0
+# the columns of `Gallery.to_frame` that every scan has (coefficients and the rest follow)
+EXPORT_COLUMNS = ("person", "path", "sha256", "quality", "method", "fitted_at", "rmse_mm",
+                  "rotation_x_deg", "rotation_y_deg", "rotation_z_deg")
 
 
 def default_path() -> Path:
@@ -85,6 +88,12 @@ def printable(name: str) -> str:
     a row of `gallery list`) escaped, everything else as given."""
     name = name if isinstance(name, str) else str(name)
     return "".join(c if c.isprintable() else repr(c)[1:-1] for c in name)
+
+
+def check_person_name(person: str) -> None:
+    """Refuse a name no one can be enrolled under (GalleryError)."""
+    if not isinstance(person, str) or not person.strip():
+        raise GalleryError("a person needs a non-empty name")
 
 
 def _uri(path: Path, mode: str) -> str:
@@ -153,6 +162,11 @@ class Gallery:
             kind = "new"
         if kind not in ("pointface", "legacy", "new"):
             raise GalleryError(f"{self.path}: not a pointface gallery ({kind}); nothing was written to it")
+        if not readonly and not (os.access(self.path, os.W_OK) and os.access(self.path.parent, os.W_OK)):
+            # SQLite would open it anyway and fail at the first write with a less helpful message
+            where = "file" if not os.access(self.path, os.W_OK) else "folder"
+            raise GalleryError(f"{self.path}: the gallery is read-only here (its {where} cannot be "
+                               "written); identify and gallery list, show and export can still read it")
         try:
             self.db = self._connect()
             if kind == "new":
@@ -367,8 +381,7 @@ class Gallery:
         for another person already (GalleryError otherwise)."""
         from ..dataset import quality_weight
 
-        if not person or not person.strip():
-            raise GalleryError("a person needs a non-empty name")
+        check_person_name(person)
         if settings.get("identity", "surface") == "surface" and "surface_version" not in settings:
             from ..fitting.identity_surface import SURFACE_VERSION
 
@@ -500,14 +513,16 @@ class Gallery:
         RMSE, rotation, coefficients a1..aN, expression e1..eM and identity surface s1..sC."""
         import pandas as pd
 
-        return pd.DataFrame([{"person": r["person"], "path": r["path"], "sha256": r["sha256"],
-                              "quality": r["quality"], "method": r["method"], "fitted_at": r["fitted_at"],
-                              "rmse_mm": r["metrics"].get("rmse_mm"),
-                              **{f"rotation_{a}_deg": v for a, v in zip("xyz", r["pose"].get("rotation_deg", ()))},
-                              **{f"a{i + 1}": c for i, c in enumerate(r["coefficients"])},
-                              **{f"e{i + 1}": c for i, c in enumerate(r["expression"])},
-                              **{f"s{i + 1}": h for i, h in enumerate(r["surface"])}}
-                             for r in self.scans()])
+        rows = [{"person": r["person"], "path": r["path"], "sha256": r["sha256"],
+                 "quality": r["quality"], "method": r["method"], "fitted_at": r["fitted_at"],
+                 "rmse_mm": r["metrics"].get("rmse_mm"),
+                 **{f"rotation_{a}_deg": v for a, v in zip("xyz", r["pose"].get("rotation_deg", ()))},
+                 **{f"a{i + 1}": c for i, c in enumerate(r["coefficients"])},
+                 **{f"e{i + 1}": c for i, c in enumerate(r["expression"])},
+                 **{f"s{i + 1}": h for i, h in enumerate(r["surface"])}}
+                for r in self.scans()]
+        # an empty gallery is still a table a script can read: its fixed columns
+        return pd.DataFrame(rows, columns=None if rows else EXPORT_COLUMNS)
 
     def samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Identity vectors X (n, k) (the gallery's `identity`), person names y (n,) and quality

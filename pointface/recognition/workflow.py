@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import GalleryError, InputError
-from .gallery import Gallery, file_sha256, printable
+from .gallery import Gallery, check_person_name, file_sha256, printable
 from .identity import identity_vector
 from .classifiers import DEFAULT_CLASSIFIER
 from .openset import DEFAULT_FRR, Match
@@ -225,8 +225,7 @@ def enrol_files(gallery: Gallery, person: str, paths, acquisition: Acquisition =
     from ..fitting.quality import enrolment_refusal
     from ..pipeline import fit_many
 
-    if not person or not person.strip():
-        raise GalleryError("a person needs a non-empty name")
+    check_person_name(person)
     model, model_path, options, preprocessing, settings, intrinsics = _model_and_settings(gallery, acquisition)
     report = EnrolReport(person)
     todo, shas = [], {}
