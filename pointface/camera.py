@@ -35,6 +35,7 @@ KINECT_V1 = Intrinsics(fx=575.816, fy=575.816, cx=319.5, cy=239.5, width=640, he
 # Kinect for Xbox One, Open3D's Kinect2DepthCameraDefault.
 KINECT_V2 = Intrinsics(fx=365.456, fy=365.456, cx=254.878, cy=205.395, width=512, height=424)
 PRESETS = {"kinect-v1": KINECT_V1, "kinect-v2": KINECT_V2}
+DEFAULT_SOURCE = "preset kinect-v1 (default)"  # where the intrinsics of a scan with no camera came from
 
 
 def parse_intrinsics(text: str) -> Intrinsics:
@@ -85,8 +86,8 @@ def sidecar_path(scan_path: Path) -> Path:
 
 
 def resolve_intrinsics(option: str | None, scan_path: Path | None) -> tuple[Intrinsics, str]:
-    """The explicit option, else the scan's sidecar file, else an organised point cloud's own
-    camera, else the Kinect v1 preset; with where they came from ("--intrinsics kinect-v2", "sidecar scan.intrinsics.json", "preset kinect-v1")."""
+    """The explicit option, else the scan's sidecar file, else a point cloud's own camera
+    (`pointcloud.cloud_camera`), else the Kinect v1 preset; with where they came from ("--intrinsics kinect-v2", "sidecar scan.intrinsics.json", "preset kinect-v1")."""
     if option:
         return parse_intrinsics(option), f"--intrinsics {option}"
     if scan_path is not None and os.path.isfile(sidecar_path(scan_path)):  # False on any OSError
@@ -95,10 +96,8 @@ def resolve_intrinsics(option: str | None, scan_path: Path | None) -> tuple[Intr
             and os.path.isfile(scan_path):
         from .pointcloud import cloud_intrinsics
 
-        k = cloud_intrinsics(scan_path)
-        if k is not None:
-            return k, "estimated from the organised point cloud"
-    return KINECT_V1, "preset kinect-v1 (default)"
+        return cloud_intrinsics(scan_path)  # its own camera, else Kinect v1 (cloud_camera)
+    return KINECT_V1, DEFAULT_SOURCE
 
 
 def _checked(k: Intrinsics, source: str) -> Intrinsics:

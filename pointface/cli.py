@@ -69,7 +69,9 @@ def _fit_options(f):
     options = [
         click.option("--intrinsics", metavar="SPEC", default=None,
                      help="kinect-v1 (default), kinect-v2, FX,FY,CX,CY or a JSON file with fx, fy, "
-                          "cx, cy. A scan.intrinsics.json beside scan.png is used automatically."),
+                          "cx, cy. A scan.intrinsics.json beside scan.png is used automatically; "
+                          "a point cloud without either has its own (organised: from its points; "
+                          "sparser than Kinect v1: from their spacing)."),
         click.option("--method", type=click.Choice(METHODS), default=None,
                      help="gauss-newton: dense least squares (default, fastest and most accurate; hair "
                           "and other occluders in front of the face are left out); "

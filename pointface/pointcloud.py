@@ -4,8 +4,9 @@ objects, turned into the depth map the fitter works on.
 An organised cloud (a PCD whose HEIGHT > 1, one point per pixel, NaN where the sensor saw
 nothing) is its own depth image: z per pixel; its intrinsics are estimated from the points
 themselves (u = fx x / z + cx, least squares) unless given. An unorganised cloud is projected
-through the given intrinsics (default: the Kinect v1 preset) into a z-buffer, the nearest point
-per pixel. Coordinates in metres (a median depth below 20) are converted to mm.
+through the given intrinsics into a z-buffer, the nearest point per pixel; without them through
+the Kinect v1 preset, or, when its points are sparser than that camera's pixels, through a
+camera whose focal length matches their spacing (`cloud_camera`). Coordinates in metres (a median depth below 20) are converted to mm.
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .camera import KINECT_V1, Intrinsics, project
+from .camera import DEFAULT_SOURCE, KINECT_V1, Intrinsics, project
 from .errors import InputError
 from .open3d_module import open3d
 
@@ -82,24 +83,16 @@ def estimate_intrinsics(points_mm: np.ndarray, size: tuple[int, int]) -> Intrins
 
 def depth_from_points(points, *, size: tuple[int, int] | None = None,
                       intrinsics: Intrinsics | None = None) -> tuple[np.ndarray, Intrinsics]:
-    """(depth (H, W) float mm, 0 = none; intrinsics) of a point cloud in the camera frame."""
+    """(depth (H, W) float mm, 0 = none; intrinsics) of a point cloud in the camera frame.
+    intrinsics None: the cloud's own camera (`cloud_camera`)."""
     points = _to_mm(np.asarray(points, dtype=np.float64).reshape(-1, 3))
     if size is not None:
         width, height = size
         z = points[:, 2].reshape(height, width)
         depth = np.where(np.isfinite(z) & (z > 0), z, 0.0)
         return depth, intrinsics or estimate_intrinsics(points, size)
-    k = intrinsics or KINECT_V1
-    width, height = k.width or 640, k.height or 480
-    good = np.isfinite(points).all(axis=1) & (points[:, 2] > 0)
-    uv = np.rint(project(k, points[good])).astype(np.int64)
-    z = points[good, 2]
-    inside = (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
-    if not inside.any():
-        raise InputError("no point of the cloud projects into the image with these intrinsics")
-    depth = np.full((height, width), np.inf)
-    np.minimum.at(depth, (uv[inside, 1], uv[inside, 0]), z[inside])  # the nearest point wins
-    depth[np.isinf(depth)] = 0.0
+    k = intrinsics or cloud_camera(points, None)[0]
+    depth = _z_buffer(points, k)
     empty = _empty_share(depth > 0)
     if empty > MAX_EMPTY_SHARE:
         # projected through a camera finer than the one that took it (a Kinect v2 cloud through
@@ -108,14 +101,30 @@ def depth_from_points(points, *, size: tuple[int, int] | None = None,
                          f"{100 * empty:.0f} % of the pixels inside it are empty at fx {k.fx:g} "
                          "px; give a camera no finer than its points (--intrinsics or a sidecar: "
                          "the one it was taken with, e.g. kinect-v2, or a smaller focal length "
-                         "for a thinned cloud)")
-    return depth, Intrinsics(k.fx, k.fy, k.cx, k.cy, width, height)
+                         "for a thinned cloud), or none to have it estimated from the points")
+    return depth, Intrinsics(k.fx, k.fy, k.cx, k.cy, depth.shape[1], depth.shape[0])
+
+
+def _z_buffer(points_mm: np.ndarray, k: Intrinsics) -> np.ndarray:
+    """The nearest point's z per pixel of camera `k` (its size, else 640x480), 0 = none."""
+    width, height = k.width or 640, k.height or 480
+    good = np.isfinite(points_mm).all(axis=1) & (points_mm[:, 2] > 0)
+    uv = np.rint(project(k, points_mm[good])).astype(np.int64)
+    z = points_mm[good, 2]
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
+    if not inside.any():
+        raise InputError("no point of the cloud projects into the image with these intrinsics")
+    depth = np.full((height, width), np.inf)
+    np.minimum.at(depth, (uv[inside, 1], uv[inside, 0]), z[inside])  # the nearest point wins
+    depth[np.isinf(depth)] = 0.0
+    return depth
 
 
 # Sensor clouds projected through their own camera leave holes of their own: 17 % inside the
 # outline for the PCL Kinect v1 frame, 12 % for a kinect2-faces crop and 24 % for a 512x424
 # frame made of one; the same Kinect v2 clouds through the Kinect v1 preset 63 % and 50 %.
 MAX_EMPTY_SHARE = 0.4
+SPACING_SAMPLE = 20_000  # points whose neighbour distance estimates a sparse cloud's focal length
 
 
 def _empty_share(valid: np.ndarray) -> float:
@@ -127,12 +136,48 @@ def _empty_share(valid: np.ndarray) -> float:
     return float(np.mean(~valid[inside])) if inside.any() else 0.0
 
 
-def cloud_intrinsics(path) -> Intrinsics | None:
-    """The camera of an organised cloud file (estimated from its points), None for others."""
+def spacing_focal(points_mm: np.ndarray) -> float:
+    """The focal length (px) at which a cloud's points lie about one pixel apart: the median of
+    depth over the distance to the nearest other point. A sensor's own cloud gives 8-9 % less
+    than its camera (the neighbours of a sloped surface are farther than a pixel apart): 339 px
+    for a Kinect v2 crop (365), 525 for the PCL Kinect v1 frame (576), so it leaves no sieve."""
+    from scipy.spatial import cKDTree
+
+    good = points_mm[np.isfinite(points_mm).all(axis=1) & (points_mm[:, 2] > 0)]
+    if len(good) < 100:
+        raise InputError("too few points in the cloud to estimate a camera for it")
+    sample = good[::max(1, len(good) // SPACING_SAMPLE)]
+    distance = cKDTree(good).query(sample, k=2)[0][:, 1]
+    apart = distance > 0  # duplicated points say nothing about the spacing
+    if apart.sum() < 100:
+        raise InputError("the cloud's points coincide: no camera can be estimated for it")
+    return float(np.median(sample[apart, 2] / distance[apart]))
+
+
+def cloud_camera(points_mm: np.ndarray, size: tuple[int, int] | None) -> tuple[Intrinsics, str]:
+    """The camera a cloud without given intrinsics is seen through, and where it came from: an
+    organised cloud's own (estimated from its points); for an unorganised one the Kinect v1
+    preset, unless its points are sparser than that camera's pixels (a Kinect v2 cloud, a
+    voxel-thinned one): then a camera of the preset's size whose focal length matches their
+    spacing (`spacing_focal`)."""
+    if size is not None:
+        return estimate_intrinsics(points_mm, size), "estimated from the organised point cloud"
+    if _empty_share(_z_buffer(points_mm, KINECT_V1) > 0) <= MAX_EMPTY_SHARE:
+        return KINECT_V1, DEFAULT_SOURCE
+    from dataclasses import replace
+
+    focal = min(spacing_focal(points_mm), KINECT_V1.fx)
+    return (replace(KINECT_V1, fx=focal, fy=focal),
+            "estimated from the point cloud's spacing: the Kinect v1 preset is finer than its points")
+
+
+def cloud_intrinsics(path) -> tuple[Intrinsics, str]:
+    """`cloud_camera` of a cloud file."""
     points, size = read_cloud(path)
-    if size is None:
-        return None
-    return estimate_intrinsics(_to_mm(points), size)
+    try:
+        return cloud_camera(_to_mm(points), size)
+    except InputError as exc:
+        raise InputError(f"{path}: {exc}") from None
 
 
 def from_open3d(geometry, intrinsics: Intrinsics | None = None):
@@ -147,7 +192,7 @@ def from_open3d(geometry, intrinsics: Intrinsics | None = None):
         valid = raw[raw > 0]
         depth = raw * 1000.0 if valid.size and np.median(valid) < METRES_IF_BELOW else raw
         k = intrinsics or KINECT_V1
-    elif isinstance(geometry, o3d.geometry.PointCloud):
+    elif isinstance(geometry, o3d.geometry.PointCloud):  # no intrinsics: its own (cloud_camera)
         depth, k = depth_from_points(np.asarray(geometry.points), intrinsics=intrinsics)
     else:
         raise InputError(f"expected an Open3D PointCloud or RGBDImage, not {type(geometry).__name__}")

@@ -200,7 +200,7 @@ def test_reference_points_that_miss_the_scan_name_their_file(runner, tmp_path):
     assert out.exit_code == 2 and out.output.startswith(f"pointface: error: {points}: reference point")
 
 
-def test_an_unorganised_cloud_sparser_than_the_camera_is_bad_input_not_no_face(runner, tmp_path):
+def test_an_unorganised_cloud_sparser_than_the_camera_is_bad_input_unless_its_camera_is_estimated(runner, tmp_path):
     from pointface.camera import backproject, load_intrinsics_json, sidecar_path
     from pointface.depth import load_depth
 
@@ -212,10 +212,16 @@ def test_an_unorganised_cloud_sparser_than_the_camera_is_bad_input_not_no_face(r
               "property float y\nproperty float z\nend_header\n")
     cloud = tmp_path / "crop.ply"
     cloud.write_text(header + "\n".join(f"{x:.2f} {y:.2f} {w:.2f}" for x, y, w in points) + "\n")
-    out = runner.invoke(cli, ["fit", str(cloud)])  # projected through the Kinect v1 preset
+    out = runner.invoke(cli, ["fit", str(cloud), "--intrinsics", "kinect-v1"])  # a sieve
     assert out.exit_code == 2 and str(cloud) in out.output and "sparser than the camera" in out.output
     out = runner.invoke(cli, ["fit", str(cloud), "--intrinsics", "kinect-v2", "--json", "-"])
     assert out.exit_code == 0 and json.loads(out.output)["status"] == "ok"
+    # with no camera given, one is estimated from the points' spacing (not the preset's sieve)
+    out = runner.invoke(cli, ["fit", str(cloud), "--json", "-"])
+    assert out.exit_code == 0, out.output
+    fitted = json.loads(out.output)
+    assert fitted["status"] == "ok" and "spacing" in fitted["camera"]["source"]
+    assert 0.85 * k.fx < fitted["camera"]["fx"] <= k.fx
 
 
 def test_no_output_is_written_over_an_input(runner, tmp_path):
