@@ -135,7 +135,7 @@ def fit_to_table(paths, table, model_path="default", options=None, *, intrinsics
     """
     import pandas as pd
 
-    from .dataset import fit_row
+    from .dataset import fit_row, scan_sha256
     from .depth import Preprocessing
     from .fitting import FitOptions
     from .pipeline import checked_model, fit_many
@@ -144,39 +144,49 @@ def fit_to_table(paths, table, model_path="default", options=None, *, intrinsics
     check_table_path(table)
     paths = [Path(p) for p in paths]
     options = (options or FitOptions()).resolved()
-    previous = read_rows(table) if resume else []
     model = checked_model(model_path)  # before the journal: a refused model leaves no file
-    if previous:
-        mismatch = resume_mismatch(previous, options, model)
-        if mismatch:
-            raise InputError(f"{table}: {mismatch}: resume with the settings it was made "
-                             f"with, or write another table")
-    if not resume and journal_path(table).exists():
-        journal_path(table).unlink()  # a fresh run: the old journal is not ours to continue
-    finished = {str(r["scan"]): r for r in previous if r.get("status") != "error"}
-    todo = [p for p in paths if str(p) not in finished or not _current(finished[str(p)])]
+    if scheduler is not None:
+        from .pipeline import check_scheduler
+
+        check_scheduler(scheduler)  # a mistyped address leaves no journal either
+    journal = _locked_journal(table)
     try:
-        torn = False
-        if journal_path(table).exists():  # a killed run may have left half a line: end it first
-            with open(journal_path(table), "rb") as f:
-                f.seek(0, os.SEEK_END)
-                if f.tell():
-                    f.seek(-1, os.SEEK_END)
-                    torn = f.read(1) != b"\n"
-        journal = open(journal_path(table), "a", encoding="utf-8")
+        previous = read_rows(table) if resume else []
+        if previous:
+            mismatch = resume_mismatch(previous, options, model)
+            if mismatch:
+                raise InputError(f"{table}: {mismatch}: resume with the settings it was made "
+                                 f"with, or write another table")
+        if not resume:
+            left = sum(1 for line in journal.read().splitlines() if line.strip())
+            if left:  # an interrupted run's finished fits: never dropped unasked
+                raise InputError(f"{table}: an interrupted run left {left} finished fit(s) in "
+                                 f"{journal_path(table)}: --resume keeps them; delete that file "
+                                 "to start afresh")
+        # Rows are matched by the file they name (a scan typed as people/a.png or as its full
+        # path is one scan); a relative name resolves against the current directory.
+        finished = {scan_key(r["scan"]): r for r in previous if r.get("status") != "error"}
+        todo = [p for p in paths if scan_key(p) not in finished or not _current(finished[scan_key(p)])]
+        with open(journal.name, "rb") as f:  # a killed run may have left half a line: end it first
+            f.seek(0, os.SEEK_END)
+            torn = False
+            if f.tell():
+                f.seek(-1, os.SEEK_END)
+                torn = f.read(1) != b"\n"
         if torn:
             journal.write("\n")
-    except OSError as exc:
-        raise InputError(f"{journal_path(table)}: cannot write the journal ({exc.strerror})") from None
+    except BaseException:
+        _release(journal, table)
+        raise
 
     def record(item):
         path, result, error = item
         person = Path(path).parent.name if person_from_folder else None
-        row = fit_row(result, person=person, error=error, scan=str(path))
+        row = {**fit_row(result, person=person, error=error, scan=str(path)), "sha256": scan_sha256(path)}
         journal.write(json.dumps(_plain(row), allow_nan=False) + "\n")
         journal.flush()
         os.fsync(journal.fileno())
-        finished[str(path)] = row
+        finished[scan_key(path)] = row
         if on_done:
             on_done(row)
 
@@ -184,19 +194,65 @@ def fit_to_table(paths, table, model_path="default", options=None, *, intrinsics
         fit_many(todo, model_path, options, intrinsics_spec=intrinsics_spec,
                  preprocessing=preprocessing or Preprocessing(), workers=workers, scheduler=scheduler,
                  on_done=record)
+        order = {scan_key(p): i for i, p in enumerate(paths)}
+        rows = sorted(finished.values(), key=lambda r: order.get(scan_key(r["scan"]), len(order)))
+        if rows and all(r.get("status") == "error" for r in rows) and not table.exists():
+            # bad input only: no table (as one unreadable scan writes no JSON)
+            journal_path(table).unlink(missing_ok=True)
+            raise InputError(f"{table}: not written: none of the {len(rows)} scans could be read "
+                             f"(the first: {rows[0]['reasons']})")
+        frame = pd.DataFrame(rows)
+        write_fit_table(frame, table)
+        journal_path(table).unlink(missing_ok=True)
+        return frame
+    finally:
+        _release(journal, table)
+
+
+def scan_key(path) -> str:
+    """The key of a scan's row: its absolute, resolved path."""
+    return os.path.realpath(str(path))
+
+
+def _locked_journal(table: Path):
+    """The table's journal, opened for reading and appending and locked for this run: a second
+    run on the same table is refused while one writes it (each would drop the other's rows)."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no lock to take
+        fcntl = None
+    for _ in range(3):
+        try:
+            journal = open(journal_path(table), "a+", encoding="utf-8")
+        except OSError as exc:
+            raise InputError(f"{journal_path(table)}: cannot write the journal ({exc.strerror})") from None
+        if fcntl is None:
+            break
+        try:
+            fcntl.flock(journal.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            journal.close()
+            raise InputError(f"{table}: another pointface run is writing this table (its journal "
+                             f"{journal_path(table)} is locked); wait for it or choose another "
+                             "--table") from None
+        try:  # the run before us may have finished and removed the file we opened: open anew
+            if os.stat(journal.name).st_ino == os.fstat(journal.fileno()).st_ino:
+                break
+        except FileNotFoundError:
+            pass
+        journal.close()
+    journal.seek(0)
+    return journal
+
+
+def _release(journal, table: Path) -> None:
+    """Close (and so unlock) the journal; an empty one is removed (nothing was fitted into it)."""
+    try:
+        empty = os.path.exists(journal.name) and os.path.getsize(journal.name) == 0
+        if empty:
+            os.unlink(journal.name)
     finally:
         journal.close()
-    order = {str(p): i for i, p in enumerate(paths)}
-    rows = sorted(finished.values(), key=lambda r: order.get(str(r["scan"]), len(order)))
-    if rows and all(r.get("status") == "error" for r in rows) and not table.exists():
-        # bad input only: no table (as one unreadable scan writes no JSON)
-        journal_path(table).unlink(missing_ok=True)
-        raise InputError(f"{table}: not written: none of the {len(rows)} scans could be read "
-                         f"(the first: {rows[0]['reasons']})")
-    frame = pd.DataFrame(rows)
-    write_fit_table(frame, table)
-    journal_path(table).unlink(missing_ok=True)
-    return frame
 
 
 def _plain(row: dict) -> dict:

@@ -26,6 +26,24 @@ class PointfaceGroup(click.Group):
     """Turns a PointfaceError anywhere below into one line on stderr and exit status 2 (bad
     input), or 3 when the input was fine but no face was found or fitted (FitFailed)."""
 
+    def main(self, args=None, prog_name=None, **extra):
+        """click's main, with its usage errors (a bad option value, a folder where a file is
+        wanted) as the one line every other bad input gets."""
+        extra.pop("standalone_mode", None)
+        try:
+            code = super().main(args, prog_name, standalone_mode=False, **extra)
+        except click.UsageError as exc:
+            command = exc.ctx.command_path if exc.ctx else "pointface"
+            click.echo(f"pointface: error: {exc.format_message()} (see {command} --help)", err=True)
+            sys.exit(EXIT_BAD_INPUT)
+        except click.Abort:  # Ctrl-C
+            click.echo("pointface: interrupted", err=True)
+            sys.exit(130)
+        except click.ClickException as exc:
+            exc.show()
+            sys.exit(exc.exit_code)
+        sys.exit(code if isinstance(code, int) else 0)
+
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)
@@ -63,6 +81,9 @@ def _model_option(f):
                              "'procedural' (pointface's synthetic model).")(command)
 
 
+SEED = click.IntRange(0, 2**32 - 1)  # what numpy's and nlopt's generators take
+
+
 def _fit_options(f):
     from .fitting.result import METHODS  # light module: no heavy imports
 
@@ -97,7 +118,7 @@ def _fit_options(f):
         click.option("--depth-scale", type=click.FloatRange(min=0, min_open=True), default=None,
                      metavar="UNITS", help="Depth units per metre in the file (default: mm for "
                      "16-bit PNGs, detected for float arrays and point clouds; TUM RGB-D: 5000)."),
-        click.option("--seed", type=int, default=0, help="Seed of the search methods."),
+        click.option("--seed", type=SEED, default=0, help="Seed of the search methods."),
     ]
     for option in reversed(options):
         f = option(f)
@@ -350,7 +371,7 @@ def _fit_batch(paths, table_path, model_path, intrinsics, preprocessing, setting
                person_from_folder, workers, scheduler, quiet):
     """Many scans: a line each, or rows of a table; exit 0 if any fitted, 3 if none had a
     plausible face, 2 if none could be read."""
-    from .batch import check_table_path, fit_to_table
+    from .batch import check_table_path, fit_to_table, scan_key
     from .fitting.quality import enrollable
     from .pipeline import fit_many
 
@@ -382,7 +403,8 @@ def _fit_batch(paths, table_path, model_path, intrinsics, preprocessing, setting
                                  scheduler=scheduler, resume=resume, person_from_folder=person_from_folder,
                                  on_done=done)
             # this run's scans only: a resumed table also holds rows of scans not asked for
-            statuses = list(frame.status[frame.scan.astype(str).isin({str(p) for p in paths})])
+            asked = {scan_key(p) for p in paths}
+            statuses = list(frame.status[frame.scan.map(scan_key).isin(asked)])
         else:
             fit_many(paths, model_path or "default", settings, intrinsics_spec=intrinsics,
                      preprocessing=preprocessing, workers=workers, scheduler=scheduler, on_done=done)
@@ -457,7 +479,7 @@ MAX_SYNTH_SIGMA = 10.0  # beyond this a "face" is not one (and 1e308 overflows t
 @cli.command(context_settings=CONTEXT)
 @click.argument("output", type=click.Path(dir_okay=False, path_type=Path))
 @_model_option
-@click.option("--seed", type=int, default=0, show_default=True, help="Random face and pose.")
+@click.option("--seed", type=SEED, default=0, show_default=True, help="Random face and pose.")
 @click.option("--coefficients", metavar="A1,A2,...", default=None,
               help="Shape coefficients in sigmas (the rest are 0) instead of a random face.")
 @click.option("--hair-mm", type=click.FloatRange(0, 60), default=0.0, show_default=True,
@@ -889,7 +911,8 @@ def gallery_remove(person, db_path):
 def gallery_export(output, db_path):
     """Write every enrolled scan as a CSV row: person, path, sha256, quality, method,
     fitted_at, rmse_mm, rotation_x_deg..rotation_z_deg, coefficients a1..aN, expression e1..eM
-    and identity surface s1..sC. An empty gallery gives the header of the fixed columns.
+    and identity surface s1..sC. An empty gallery gives the header of the fixed columns;
+    OUTPUT '-' writes the table to standard output.
 
     \b
     Example:
@@ -899,6 +922,9 @@ def gallery_export(output, db_path):
 
     outputs = OutputPlan(output=(output, TABLE))
     table = _open_gallery(db_path).to_frame()
+    if str(output) == "-":  # for a pipe: the table alone on standard output
+        click.echo(table.to_csv(index=False), nl=False)
+        return
     with outputs:
         table.to_csv(outputs["output"], index=False)
     click.echo(f"wrote {len(table)} scan(s) to {output}")
@@ -921,11 +947,12 @@ def gallery_export(output, db_path):
               help="Shape components (default 20 for gauss-newton, else 10).")
 @click.option("--intrinsics", metavar="SPEC", default=None,
               help="Camera of FOLDER's scans that have no sidecar (default kinect-v1).")
-@click.option("--seed", type=int, default=0, show_default=True, help="People, poses and noise.")
+@click.option("--seed", type=SEED, default=0, show_default=True, help="People, poses and noise.")
 @click.option("--fits", "fits_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="A fit table (CSV): read it instead of fitting when it exists (refused when it "
-                   "holds other scans than FOLDER's, or fits of another --method or --components), "
-                   "else write it.")
+                   "holds other scans than FOLDER's, or fits of another --method or --components; "
+                   "without FOLDER, refused with --people, --scans, --seed or --hair-mm, which "
+                   "it cannot honour), else write it.")
 @click.option("--csv", "csv_prefix", type=click.Path(path_type=Path), default=None, metavar="PREFIX",
               help="Write PREFIX_summary.csv and PREFIX_scores.csv.")
 @click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), default=None,
@@ -964,10 +991,15 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
 
     from .outputs import FIGURE, TABLE, OutputPlan
 
+    from .camera import sidecar_path
+
     reuse = fits_path is not None and fits_path.exists()
+    pairs = person_frames(folder) if folder else None
+    read = [fits_path if reuse else None, *(p for _, scan in pairs or () for p in (scan, sidecar_path(scan)))]
     outputs = OutputPlan(plot=(plot, FIGURE), fits=(None if reuse else fits_path, TABLE),
                          summary=(f"{csv_prefix}_summary.csv" if csv_prefix else None, TABLE),
-                         scores=(f"{csv_prefix}_scores.csv" if csv_prefix else None, TABLE))
+                         scores=(f"{csv_prefix}_scores.csv" if csv_prefix else None, TABLE),
+                         inputs=read)
     from .models import load_model
 
     settings = _fit_settings(method, components, seed)
@@ -984,6 +1016,13 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
             unlike = scans_unlike_folder(fits, folder)
             if unlike:
                 raise PointfaceError(f"{fits_path}: {unlike}: name another --fits to fit {folder}")
+        else:  # synthetic people: the table does not say how they were made, so nothing may ask
+            given = [f"--{name.replace('_', '-')}" for name in ("people", "scans", "seed", "hair_mm")
+                     if click.get_current_context().get_parameter_source(name).name != "DEFAULT"]
+            if given:
+                raise PointfaceError(f"{fits_path}: its fits are reused as they are, so "
+                                     f"{', '.join(given)} would not apply: name another --fits to "
+                                     "fit new synthetic people")
         chosen = {name for name in ("method", "components")
                   if click.get_current_context().get_parameter_source(name).name != "DEFAULT"}
         if chosen:  # settings the user asked for, which the table's fits must have
@@ -991,7 +1030,6 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
             if mismatch:
                 raise PointfaceError(f"{fits_path}: {mismatch}")
     else:
-        pairs = person_frames(folder) if folder else None
         bar = _bar(len(pairs) if pairs else people * scans, "fit", quiet)
         try:
             if pairs:
@@ -1003,6 +1041,8 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
         finally:
             if bar:
                 bar.close()
+    for row in fits[fits.status == "error"].itertuples():  # unreadable: named, not a "no face"
+        _skipped(row.scan, row.reasons)
     summary, scores = open_set_protocol(fits, enrolled=enrolled, identity=identity, model=model)
     if summary.empty:
         raise PointfaceError("no person has a well-fitted frame to enrol; nothing to evaluate")
@@ -1013,12 +1053,13 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
     if as_json:
         click.echo(json.dumps(json.loads(summary.to_json(orient="records")), indent=2))
     else:
-        ok = fits.status == "ok"
+        ok, unreadable = fits.status == "ok", int((fits.status == "error").sum())
         noisy = int((ok & ~enrollable_rows(fits)).sum())
         click.echo(f"{fits.person.nunique()} people, {len(fits)} scans, {int(ok.sum())} fitted "
-                   f"({len(fits) - int(ok.sum())} without a plausible face, {noisy} too noisy to "
-                   f"enrol and probed only); {enrolled} enrolled per person, each person in turn "
-                   "the stranger")
+                   f"({len(fits) - int(ok.sum()) - unreadable} without a plausible face, "
+                   + (f"{unreadable} unreadable, " if unreadable else "")
+                   + f"{noisy} too noisy to enrol and probed only); {enrolled} enrolled per person, "
+                   "each person in turn the stranger")
         shown = summary.drop(columns=["folds", "no_face_frames"]).copy()
         for col in shown.columns:
             if col not in ("classifier", "known_probes", "stranger_probes"):

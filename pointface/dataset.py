@@ -47,12 +47,21 @@ def scans_unlike_folder(fits, folder) -> str | None:
         path = Path(path)
         return path.parent.name, path.name
 
-    wanted = {key(p) for _, p in person_frames(folder)}
+    frames = {key(p): p for _, p in person_frames(folder)}
     held = {key(p) for p in fits.scan.astype(str)}
-    if held == wanted:
-        return None
-    return (f"it holds the fits of other scans than {folder}'s ({len(wanted & held)} of its "
-            f"{len(wanted)} person/frame scans are in it, {len(held - wanted)} rows are not its)")
+    if held != set(frames):
+        missing, extra = len(set(frames) - held), len(held - set(frames))
+        return (f"it holds the fits of other scans than {folder}'s ("
+                + ", ".join(part for part in (f"{missing} of the folder's {len(frames)} scans have no row" if missing else "",
+                                              f"{extra} of its rows are of scans the folder does not have" if extra else "")
+                            if part) + ")")
+    if "sha256" in fits:  # tables written before session 19 have no hashes: names only
+        changed = [scan for scan, sha in zip(fits.scan.astype(str), fits.sha256)
+                   if isinstance(sha, str) and sha != scan_sha256(frames[key(scan)])]
+        if changed:
+            return (f"{len(changed)} of its rows were fitted to other files than the folder's "
+                    f"scans of those names (by content; the first: {changed[0]})")
+    return None
 
 
 def quality_weight(result) -> float:
@@ -129,7 +138,7 @@ def read_fit_table(path):
             table = pd.read_parquet(path)
         else:  # text columns stay text ("007" is a person, not 7)
             table = pd.read_csv(path, dtype={"scan": str, "person": str, "status": str, "reasons": str,
-                                             "method": str, "model_fingerprint": str})
+                                             "method": str, "model_fingerprint": str, "sha256": str})
     except FileNotFoundError:
         raise InputError(f"{path}: fit table not found") from None
     except ImportError:
@@ -176,5 +185,16 @@ def fit_dataset(pairs, model_path="default", options=None, *, intrinsics_spec=No
     results = fit_many([p for _, p in pairs], model_path, options or FitOptions(components=20),
                        intrinsics_spec=intrinsics_spec, preprocessing=preprocessing or Preprocessing(),
                        workers=workers, on_done=on_done)
-    return pd.DataFrame([fit_row(result, person=person, error=error, scan=str(path))
+    return pd.DataFrame([{**fit_row(result, person=person, error=error, scan=str(path)),
+                          "sha256": scan_sha256(path)}
                          for (person, _), (path, result, error) in zip(pairs, results)])
+
+
+def scan_sha256(path):
+    """The scan's content hash (a reused table is checked against it), None if unreadable."""
+    from .safeio import file_sha256
+
+    try:
+        return file_sha256(path)
+    except OSError:
+        return None

@@ -115,6 +115,10 @@ def enrolment_mask(fits, enrolled: int) -> np.ndarray:
     return clean & (rank < enrolled)
 
 
+SCORE_COLUMNS = ("classifier", "stranger", "scan", "truth", "enrolled", "best", "correct", "distance",
+                 "evidence", "threshold", "accepted", "pitch_beyond_enrolled_deg")
+
+
 def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: float = 0.05,
                       quality_weights: bool = True, identity: str = "surface", model=None):
     """The thesis's protocol with every person in turn as the stranger.
@@ -149,7 +153,14 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
 
     names = classifiers or list(CLASSIFIERS)
     fits = fits.reset_index(drop=True)
+    if "person" not in fits or fits.person.isna().all():
+        raise InputError("the fit table has no person column (`pointface fit --table` writes it "
+                         "with --person-from-folder)")
     ok = (fits.status == "ok").to_numpy()
+    fitted_people = fits.person[ok].nunique()
+    if fitted_people < 2:
+        raise InputError(f"the protocol needs fitted frames of at least two people (one enrolled, "
+                         f"another the stranger); {'only one person has' if fitted_people else 'no one has'} them")
     if identity not in TABLE_PREFIX:
         raise ValueError(f"identity must be one of {', '.join(TABLE_PREFIX)}, got {identity!r}")
     X = coefficient_matrix(fits, TABLE_PREFIX[identity])
@@ -206,7 +217,7 @@ def open_set_protocol(fits, *, enrolled: int = 5, classifiers=None, target_frr: 
                                    "accepted": m.person is not None,
                                    "pitch_beyond_enrolled_deg": pitch_beyond_enrolled(
                                        enrolled_pitch[m.best], pitch[i])})
-    scores = pd.DataFrame(score_rows)
+    scores = pd.DataFrame(score_rows, columns=SCORE_COLUMNS)
     failed = fits[~ok]
     summary = []
     for name, group in scores.groupby("classifier", sort=False):
@@ -231,8 +242,8 @@ def detection_identification_rate(known_scores, correct, unknown_scores, fpir: f
     known_scores, correct = np.asarray(known_scores), np.asarray(correct, bool)
     if len(known_scores) == 0:
         return float("nan")
-    if len(unknown_scores) == 0:
-        return float(np.mean(correct))
+    if len(unknown_scores) == 0:  # no stranger to be falsely accepted: no threshold to set
+        return float("nan")
     ranked = np.sort(np.asarray(unknown_scores))[::-1]
     allowed = int(np.floor(fpir * len(ranked)))
     threshold = ranked[allowed] if allowed < len(ranked) else -np.inf

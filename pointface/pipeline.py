@@ -141,6 +141,29 @@ def local_pool(workers: int):
                                initializer=worker_defaults, initargs=(thread_settings(),))
 
 
+MAX_LOCAL_WORKERS = 64  # as --workers
+
+
+def check_scheduler(scheduler: str) -> None:
+    """Refuse a --scheduler that is neither local:N (1 <= N <= 64) nor a host:port address,
+    before anything is started or written."""
+    if scheduler.startswith("local:"):
+        count = scheduler.split(":", 1)[1]
+        if not count.isdigit() or not 1 <= int(count) <= MAX_LOCAL_WORKERS:
+            raise InputError(f"--scheduler {scheduler}: expected local:N with 1 <= N <= {MAX_LOCAL_WORKERS}")
+        return
+    from urllib.parse import urlsplit
+
+    address = urlsplit(scheduler if "://" in scheduler else f"tcp://{scheduler}")
+    try:
+        port = address.port
+    except ValueError:
+        port = None
+    if not address.hostname or port is None:
+        raise InputError(f"--scheduler {scheduler}: expected local:N or a scheduler's address "
+                         "host:port (tcp://host:8786)")
+
+
 @contextmanager
 def dask_client(scheduler: str):
     """A dask.distributed Client, closed afterwards: "local:N" starts (and then stops) N
@@ -149,13 +172,9 @@ def dask_client(scheduler: str):
         from dask.distributed import Client, LocalCluster
     except ImportError:
         raise InputError("--scheduler needs Dask: pip install 'pointface[dask]'") from None
+    check_scheduler(scheduler)
     if scheduler.startswith("local:"):
-        try:
-            n = int(scheduler.split(":", 1)[1])
-        except ValueError:
-            n = 0
-        if n < 1:
-            raise InputError(f"--scheduler {scheduler}: expected local:N with N >= 1")
+        n = int(scheduler.split(":", 1)[1])
         import dask
 
         from .threads import VERIFICATION_THREADS_VARIABLE as THREADS
@@ -174,7 +193,7 @@ def dask_client(scheduler: str):
         return
     try:
         client = Client(scheduler, timeout=10)
-    except (OSError, TimeoutError) as exc:
+    except (OSError, TimeoutError, ValueError) as exc:
         raise InputError(f"--scheduler {scheduler}: cannot reach the Dask scheduler ({exc})") from None
     with client:
         yield client

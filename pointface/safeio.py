@@ -34,6 +34,17 @@ def regular_file(path, what: str = "file", max_bytes: int | None = None) -> Path
     return path
 
 
+def file_sha256(path) -> str:
+    """The hex SHA-256 of a file's bytes: what galleries and fit tables know a scan by."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
 def read_json(path, what: str = "JSON file"):
     """The parsed content of a small JSON file (strict: no NaN or infinity literals)."""
     path = regular_file(path, what, MAX_JSON_BYTES)

@@ -238,3 +238,42 @@ def test_a_fit_with_too_few_inliers_for_a_residual_still_gets_its_row():
     row = fit_row(result, person="p", scan="s.png")
     assert row["status"] == "implausible" and row["inlier_share"] == 0.0
     assert "robust_residual_mm" not in row
+
+
+def test_resume_knows_a_scan_by_its_file_not_by_how_its_path_was_typed(people, tmp_path, monkeypatch):
+    table = tmp_path / "fits.csv"
+    monkeypatch.chdir(people)
+    first = CliRunner().invoke(cli, ["fit", "alice/1.png", "--table", str(table)])
+    assert first.exit_code == 0, first.output
+    fitted_s = pd.read_csv(table).fit_s[0]
+    again = CliRunner().invoke(cli, ["fit", str(people / "alice" / "1.png"), "--table", str(table), "--resume"])
+    assert again.exit_code == 0, again.output
+    frame = pd.read_csv(table)
+    assert len(frame) == 1 and frame.fit_s[0] == fitted_s  # one row, not fitted again
+    assert isinstance(frame.sha256[0], str) and len(frame.sha256[0]) == 64
+
+
+def test_a_second_run_on_a_table_being_written_and_a_fresh_run_over_a_journal_are_refused(people, tmp_path):
+    import fcntl
+
+    table = tmp_path / "fits.csv"
+    scan = str(people / "alice" / "1.png")
+    with open(journal_path(table), "a") as held:  # another run writing this table
+        fcntl.flock(held.fileno(), fcntl.LOCK_EX)
+        out = CliRunner().invoke(cli, ["fit", scan, "--table", str(table), "--resume"])
+        assert out.exit_code == 2 and "another pointface run is writing this table" in out.output
+    row = json.dumps({"scan": scan, "person": "alice", "status": "ok", "quality": 0.5}) + "\n"
+    journal_path(table).write_text(row)  # what an interrupted run left
+    out = CliRunner().invoke(cli, ["fit", scan, "--table", str(table)])
+    assert out.exit_code == 2 and "an interrupted run left 1 finished fit(s)" in out.output
+    assert journal_path(table).read_text() == row and not table.exists()
+
+
+def test_a_bad_scheduler_is_one_line_and_leaves_no_journal(people, tmp_path):
+    table = tmp_path / "fits.csv"
+    for scheduler in ("foo", "local:0", "local:1000"):
+        out = CliRunner().invoke(cli, ["fit", str(people / "alice" / "1.png"), "--table", str(table),
+                                       "--scheduler", scheduler])
+        assert out.exit_code == 2 and out.output.count("\n") == 1, out.output
+        assert f"--scheduler {scheduler}: expected" in out.output
+        assert not journal_path(table).exists() and not table.exists()

@@ -247,3 +247,21 @@ def test_enrol_without_a_name_and_identify_bad_input_write_nothing(runner, tmp_p
     assert out.exit_code == 2 and not (tmp_path / "j.json").exists()
     out = runner.invoke(cli, ["identify", str(REAL_CROP), "--db", str(db), "--threshold", "nan"])
     assert out.exit_code == 2 and "finite" in out.output
+
+
+def test_usage_errors_are_one_line_with_exit_2(runner, tmp_path):
+    for args, said in ((["synth", str(tmp_path / "x.png"), "--seed", "-5"], "'--seed': -5 is not in the range"),
+                       (["gallery", "list", "--db", str(tmp_path)], "is a directory"),
+                       (["fit"], "Missing argument 'SCANS...'")):
+        out = runner.invoke(cli, args)
+        assert out.exit_code == 2 and out.output.count("\n") == 1 and said in out.output, out.output
+        assert out.output.startswith("pointface: error: ") and "--help)" in out.output
+    assert not list(tmp_path.iterdir())
+
+
+def test_gallery_export_to_standard_output(runner, tmp_path):
+    from pointface.recognition import Gallery
+
+    Gallery(tmp_path / "g.sqlite").close()
+    out = runner.invoke(cli, ["gallery", "export", "-", "--db", str(tmp_path / "g.sqlite")])
+    assert out.exit_code == 0 and out.output.startswith("person,path,sha256,")

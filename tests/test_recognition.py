@@ -490,6 +490,24 @@ def test_evaluate_a_folder_of_real_people(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path / "elsewhere")
     out = runner.invoke(cli, ["evaluate", "../people", "--enrolled", "3", "--fits", "../relative.csv", "--json"])
     assert out.exit_code == 0, out.output
+    # no output over an input; a table of other files under the same names; what it cannot honour
+    scan = tmp_path / "people" / "person01" / "00.png"
+    before = scan.read_bytes()
+    out = runner.invoke(cli, ["evaluate", str(tmp_path / "people"), *table, "--plot", str(scan)])
+    assert out.exit_code == 2 and "is one of this command's inputs" in out.output and scan.read_bytes() == before
+    shutil.copytree(tmp_path / "people", tmp_path / "swapped")
+    shutil.copy(faces / "person04" / "00.png", tmp_path / "swapped" / "person01" / "00.png")
+    out = runner.invoke(cli, ["evaluate", str(tmp_path / "swapped"), *table])
+    assert out.exit_code == 2 and "1 of its rows were fitted to other files" in out.output, out.output
+    out = runner.invoke(cli, ["evaluate", *table, "--seed", "5"])
+    assert out.exit_code == 2 and "--seed would not apply" in out.output
+    from pointface.errors import InputError
+
+    fits = pd.read_csv(tmp_path / "fits.csv")
+    with pytest.raises(InputError, match="at least two people"):
+        open_set_protocol(fits[fits.person == "person01"], enrolled=3)
+    with pytest.raises(InputError, match="no person column"):
+        open_set_protocol(fits.drop(columns="person"), enrolled=3)
 
 
 def test_crafted_gallery_contents_are_one_line_errors_or_retrained(tmp_path):

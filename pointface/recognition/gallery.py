@@ -73,14 +73,6 @@ def default_path() -> Path:
     return Path(env) if env else Path(platformdirs.user_data_dir("pointface")) / "gallery.sqlite"
 
 
-def file_sha256(path) -> str:
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def printable(name: str) -> str:

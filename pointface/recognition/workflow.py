@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import GalleryError, InputError
-from .gallery import Gallery, check_person_name, file_sha256, printable
+from ..safeio import file_sha256
+from .gallery import Gallery, check_person_name, printable
 from .identity import identity_vector
 from .classifiers import DEFAULT_CLASSIFIER
 from .openset import DEFAULT_FRR, Match
