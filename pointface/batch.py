@@ -102,6 +102,39 @@ def resume_mismatch(rows: list[dict], options, model,
     return f"its rows were fitted with {', '.join(was)}, this run asks for {', '.join(now)}"
 
 
+def run_settings(preprocessing, intrinsics_spec, options) -> str:
+    """What a table row records of how its scan was prepared and fitted beyond method,
+    components and model (the `fit_settings` column, JSON): band, ROI, median filter, depth
+    scale, the intrinsics option and whether expression was fitted."""
+    from dataclasses import asdict
+
+    return json.dumps({**asdict(preprocessing), "intrinsics": intrinsics_spec or "auto",
+                       "expression": options.expression}, sort_keys=True)
+
+
+def settings_mismatch(rows: list[dict], settings: str) -> str | None:
+    """How the `fit_settings` of a table's rows differ from this run's, in one phrase (rows of
+    tables written before the column: not compared); None when they do not."""
+    wanted = json.loads(settings)
+    differing = {}
+    for row in rows:
+        recorded = row.get("fit_settings")
+        if not isinstance(recorded, str):
+            continue
+        try:
+            recorded = json.loads(recorded)
+        except ValueError:
+            continue
+        for key, value in recorded.items():
+            if key in wanted and value != wanted[key]:
+                differing.setdefault(key, value)
+    if not differing:
+        return None
+    was = ", ".join(f"{k} {json.dumps(v)}" for k, v in sorted(differing.items()))
+    now = ", ".join(f"{k} {json.dumps(wanted[k])}" for k in sorted(differing))
+    return f"its rows were prepared with {was}, this run asks for {now}"
+
+
 def check_table_path(path: Path) -> None:
     if path.suffix.lower() not in TABLE_SUFFIXES:
         raise InputError(f"{path}: a table is .csv or .parquet")
@@ -152,8 +185,9 @@ def fit_to_table(paths, table, model_path="default", options=None, *, intrinsics
     journal = _locked_journal(table)
     try:
         previous = read_rows(table) if resume else []
+        settings = run_settings(preprocessing or Preprocessing(), intrinsics_spec, options)
         if previous:
-            mismatch = resume_mismatch(previous, options, model)
+            mismatch = resume_mismatch(previous, options, model) or settings_mismatch(previous, settings)
             if mismatch:
                 raise InputError(f"{table}: {mismatch}: resume with the settings it was made "
                                  f"with, or write another table")
@@ -182,7 +216,8 @@ def fit_to_table(paths, table, model_path="default", options=None, *, intrinsics
     def record(item):
         path, result, error = item
         person = Path(path).parent.name if person_from_folder else None
-        row = {**fit_row(result, person=person, error=error, scan=str(path)), "sha256": scan_sha256(path)}
+        row = {**fit_row(result, person=person, error=error, scan=str(path)), "sha256": scan_sha256(path),
+               "fit_settings": settings}
         journal.write(json.dumps(_plain(row), allow_nan=False) + "\n")
         journal.flush()
         os.fsync(journal.fileno())

@@ -138,7 +138,8 @@ def read_fit_table(path):
             table = pd.read_parquet(path)
         else:  # text columns stay text ("007" is a person, not 7)
             table = pd.read_csv(path, dtype={"scan": str, "person": str, "status": str, "reasons": str,
-                                             "method": str, "model_fingerprint": str, "sha256": str})
+                                             "method": str, "model_fingerprint": str, "sha256": str,
+                                             "fit_settings": str})
     except FileNotFoundError:
         raise InputError(f"{path}: fit table not found") from None
     except ImportError:

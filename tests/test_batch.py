@@ -76,7 +76,10 @@ def test_resume_refuses_a_table_fitted_with_other_settings(people, tmp_path):
     before = table.read_bytes()
     for extra, said in ((["--components", "10"], "components 20, this run asks for components 10"),
                         (["--method", "crs2"], "method gauss-newton, components 20, this run asks "
-                                                "for method crs2, components 10")):
+                                                "for method crs2, components 10"),
+                        (["--median", "5"], 'prepared with median_px 0, this run asks for median_px 5'),
+                        (["--no-expression"], 'expression null, this run asks for expression false'),
+                        (["--intrinsics", "kinect-v2"], 'intrinsics "auto", this run asks for intrinsics "kinect-v2"')):
         out = runner.invoke(cli, ["fit", alice[0], "--table", str(table), "--resume", *extra])
         assert out.exit_code == 2 and said in out.output and len(out.output.splitlines()) == 1, out.output
         assert table.read_bytes() == before
