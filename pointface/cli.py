@@ -278,6 +278,8 @@ def fit(scans, model_path, intrinsics, method, components, near, far, band, roi,
     \b
     Exit status: 0 fitted; 2 bad input (one line naming the file); 3 no face found or
     no plausible fit (the reasons are printed; nothing is written unless --keep-failed).
+    With several scans: 0 when any fitted, 3 when none had a plausible face, 2 when none could
+    be read; a --table is written in the first two cases (its rows say what failed).
 
     \b
     Examples:
@@ -408,6 +410,17 @@ def _fit_batch(paths, table_path, model_path, intrinsics, preprocessing, setting
         else:
             fit_many(paths, model_path or "default", settings, intrinsics_spec=intrinsics,
                      preprocessing=preprocessing, workers=workers, scheduler=scheduler, on_done=done)
+    except KeyboardInterrupt:
+        if table_path is None:
+            raise
+        from .batch import journal_path
+
+        if bar:
+            bar.close()
+            bar = None
+        click.echo(f"pointface: interrupted: {len(statuses)} finished fit(s) are kept in "
+                   f"{journal_path(table_path)}; the same command with --resume goes on", err=True)
+        sys.exit(130)
     finally:
         if bar:
             bar.close()
@@ -544,6 +557,12 @@ def synth(output, model_path, seed, coefficients, hair_mm, smile_mm, clean, intr
     scan, truth = synthesize(model, rng=np.random.default_rng(seed), coefficients=alpha,
                              intrinsics=k, hair_mm=hair_mm, sensor=sensor, smile_mm=smile_mm)
     truth["seed"] = seed
+    nose = truth["landmarks_px"].get("nose_tip")
+    height, width = scan.shape
+    if nose is not None and not (0 <= nose[0] < width and 0 <= nose[1] < height):
+        raise PointfaceError(f"--intrinsics {intrinsics}: the face falls outside the {width}x{height} "
+                             f"image (nose tip at pixel {nose[0]:.0f},{nose[1]:.0f}); put the "
+                             "principal point inside it")
     with outputs:
         Image.fromarray(scan).save(outputs["output"])
         _write_json(outputs["truth"], truth)
@@ -1074,7 +1093,11 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
         if "plot" in outputs:
             from .plots import recognition_figure
 
-            best = summary.sort_values("rank1", ascending=False).classifier.iloc[0]
+            from .recognition import DEFAULT_CLASSIFIER
+
+            # the default unless another names more right (a stable sort: ties keep it first)
+            order = summary.assign(default=summary.classifier != DEFAULT_CLASSIFIER)
+            best = order.sort_values(["rank1", "default"], ascending=[False, True]).classifier.iloc[0]
             recognition_figure(scores, best, outputs["plot"])
 
 
