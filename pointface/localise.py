@@ -50,6 +50,12 @@ NOSE_SPACING_MM = 30.0       # candidates closer than this are one candidate
 NEARNESS_WINDOW_MM = 60.0    # nearness is judged against the nearest point this close around
 NOSE_NEARNESS = 0.5          # prominence traded per mm behind that nearest point
 MIN_PROMINENCE_MM = 1.5
+# The localiser ranks candidates by prominence less this many times the depth noise around them
+# (`_local_noise`; the fit's nose checks do not): the true nose was among a frame's 10
+# candidates on 320 -> 321 of 324 real crops (the first on 53 -> 60, among the first three on
+# 203 -> 225) and on 48 -> 53 of 60 frames of an outside evaluator's simulator turned less than
+# 45 deg (two noise levels; docs/architecture.md, session 19).
+NOISE_PENALTY = 3.0
 TARGET_RADIUS_MM = 140.0    # scan kept around a candidate for its alignment
 TARGET_POINTS = 4000        # and thinned to about this many points
 FACE_POINTS = 400           # vertices of the mean face's inner crop that are aligned and scored
@@ -217,7 +223,8 @@ def segments(depth: DepthMap) -> tuple[np.ndarray, int]:
 
 
 def nose_candidates(depth: DepthMap, labels: np.ndarray, max_candidates: int,
-                    axis=None, frame_edges: bool = True, mapper=map) -> list[tuple[float, int, int]]:
+                    axis=None, frame_edges: bool = True, mapper=map,
+                    noise_penalty: float = 0.0) -> list[tuple[float, int, int]]:
     """(prominence mm, u, v) of the most prominent points of every head-sized segment, best
     first. Prominence: the segment's mean depth around the point (Gaussian, NOSE_CONTEXT_MM)
     minus the point's depth, less NOSE_NEARNESS per mm behind the nearest point close around
@@ -230,21 +237,24 @@ def nose_candidates(depth: DepthMap, labels: np.ndarray, max_candidates: int,
     frame_edges : no candidates within a sigma of the image's edges (beyond a frame's or a
         user's crop's edge the scan is unknown; a face region's edges are our own cut).
     mapper : how the segments are mapped (a thread pool's map: SciPy's filters and numpy release
-        the GIL); the candidates are the same whatever it is."""
+        the GIL); the candidates are the same whatever it is.
+    noise_penalty : less this many times the depth noise around the point (`_local_noise`): a
+        far, noisy wall's single pixels stand out by 30-36 mm (sigma 6-7 mm at 2 m on Kinect v1),
+        more than a nose (see NOISE_PENALTY)."""
     from scipy.ndimage import find_objects
 
     boxes = [(index, box) for index, box in enumerate(find_objects(labels), start=1) if box is not None]
     # The largest first, so that a pool starts on a whole frame's wall before the person.
     boxes.sort(key=lambda ib: -(ib[1][0].stop - ib[1][0].start) * (ib[1][1].stop - ib[1][1].start))
-    found = [c for cs in mapper(lambda ib: _segment_candidates(depth, labels, *ib, axis, frame_edges),
-                                boxes)
+    found = [c for cs in mapper(lambda ib: _segment_candidates(depth, labels, *ib, axis, frame_edges,
+                                                               noise_penalty), boxes)
              for c in cs]
     found.sort(reverse=True)
     return found[:max_candidates]
 
 
 def _segment_candidates(depth: DepthMap, labels: np.ndarray, index: int, box, axis,
-                        frame_edges: bool) -> list[tuple[float, int, int]]:
+                        frame_edges: bool, noise_penalty: float = 0.0) -> list[tuple[float, int, int]]:
     """`nose_candidates` of one segment (its label and bounding box), unsorted."""
     from scipy.ndimage import maximum_filter
 
@@ -265,6 +275,8 @@ def _segment_candidates(depth: DepthMap, labels: np.ndarray, index: int, box, ax
     window = max(3, int(round(2 * NEARNESS_WINDOW_MM * px_per_mm)) | 1)
     surroundings, support, nearest = _surroundings(d, mask, sigma, window)
     score = surroundings - d - NOSE_NEARNESS * np.where(mask, d - nearest, 0.0)
+    if noise_penalty:
+        score -= noise_penalty * _local_noise(d, mask, sigma)
     # Points with most of their surroundings missing lie on the rim (a profile's nose does
     # too, but the start rotations of other candidates reach it); nor is the frame's edge a
     # nose: what lies beyond it is unknown, not background.
@@ -279,6 +291,22 @@ def _segment_candidates(depth: DepthMap, labels: np.ndarray, index: int, box, ax
     spacing = max(3, int(round(2 * NOSE_SPACING_MM * px_per_mm)) | 1)
     peaks = (score == maximum_filter(score, size=spacing)) & (score > MIN_PROMINENCE_MM)
     return [(float(score[v, u]), int(u + cols0), int(v + rows0)) for v, u in zip(*np.nonzero(peaks))]
+
+
+def _local_noise(d: np.ndarray, mask: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Per-pixel depth noise (mm) of a segment around each pixel: the Gaussian-weighted RMS of
+    each pixel's difference from the mean of its four neighbours (iid noise sigma gives
+    1.118 sigma), over the pixels whose four neighbours lie on the segment."""
+    inner = mask.copy()
+    inner[1:] &= mask[:-1]
+    inner[:-1] &= mask[1:]
+    inner[:, 1:] &= mask[:, :-1]
+    inner[:, :-1] &= mask[:, 1:]
+    p = np.pad(d, 1, mode="edge")
+    r = d - 0.25 * (p[:-2, 1:-1] + p[2:, 1:-1] + p[1:-1, :-2] + p[1:-1, 2:])
+    r2 = np.where(inner, r * r, 0.0)
+    mean_r2 = _surroundings(r2, inner, sigma_px, 3)[0] if inner.any() else np.zeros_like(d)
+    return np.sqrt(np.maximum(mean_r2, 0.0)) / 1.118
 
 
 def _depth_along(depth: DepthMap, box, axis) -> np.ndarray:
@@ -559,6 +587,8 @@ def localise(depth: DepthMap, model, options: LocaliseOptions = LocaliseOptions(
         # that rotation alone.
         if profiles:
             def along(yaw):
+                # No noise penalty here: on an outside evaluator's simulator it fitted 3
+                # more of 30 faces turned 45-60 deg, and lost a real crop (person06/51; session 19).
                 return nose_candidates(cleaned, labels, options.profile_candidates,
                                        rotation_matrix(0.0, yaw, 0.0)[:, 2])
 
@@ -567,7 +597,7 @@ def localise(depth: DepthMap, model, options: LocaliseOptions = LocaliseOptions(
                       for c in candidates]
         else:
             starts = [(*c, yaw) for c in nose_candidates(cleaned, labels, options.max_candidates,
-                                                         mapper=pool.map)
+                                                         mapper=pool.map, noise_penalty=NOISE_PENALTY)
                       for yaw in options.yaw_starts_deg]
         if not starts:
             return Localisation((), (), ("no surface of a head's size stands out like a nose",),

@@ -328,3 +328,32 @@ def test_a_bad_pointface_threads_is_refused_in_one_line(monkeypatch, value):
     monkeypatch.setenv("POINTFACE_THREADS", value)
     with pytest.raises(InputError, match="POINTFACE_THREADS"):
         verification_threads()
+
+
+def test_a_noisy_far_wall_does_not_crowd_the_nose_out_of_the_candidates(packaged_model):
+    """A Kinect v1 wall at 2.1 m has sigma 6.7 mm (FORMATS.md) per pixel, quantised in 1/8 px
+    of disparity: its single pixels stand out by ~29 mm, more than this nose (20-28 mm), and took
+    every candidate place. Ranked less the local noise, the nose comes first and the face fits."""
+    from pointface.localise import NOISE_PENALTY, nose_candidates
+    from pointface.synth import synthesize
+
+    model = packaged_model
+    scan, truth = synthesize(model, rng=np.random.default_rng(3))
+    rng = np.random.default_rng(3)
+    disparity = 8 * 75.0 * 580.0  # mm x 1/8 px: baseline 75 mm, focal 580 px
+    wall = disparity / np.round(disparity / (2100.0 + rng.normal(0, 6.7, scan.shape)))
+    depth = DepthMap(np.where((scan > 0) & (scan < 1500), scan, wall), KINECT_V1, "face before a noisy wall")
+    nose = np.array(truth["landmarks_px"]["nose_tip"])
+    cleaned = clean(depth)
+    labels, _ = segments(cleaned)
+
+    def rank(penalty):
+        candidates = nose_candidates(cleaned, labels, 10, noise_penalty=penalty)
+        return [i for i, (_, u, v) in enumerate(candidates) if np.hypot(u - nose[0], v - nose[1]) < 8]
+
+    assert rank(0.0) == []  # the trap is real: the wall's pixels outrank the nose
+    assert rank(NOISE_PENALTY) == [0]
+    result = fit(depth, model)
+    assert result.ok, result.reasons
+    fitted = result.pose.apply(model.instance(result.shape_coefficients)[[model.nose_tip]])[0]
+    assert np.linalg.norm(fitted - np.array(truth["nose_tip_mm"])) < 3.0
