@@ -81,9 +81,9 @@ def fit_row(result, *, person: str | None = None, error: str | None = None, scan
 
     row = {"scan": scan or (result.scan if result is not None else ""), "person": person}
     if result is None:
-        return {**row, "status": "error", "reasons": error or "", "quality": 0.0, "enrollable": 0.0}
+        return {**row, "status": "error", "reasons": error or "", "quality": 0.0, "enrollable": False}
     row.update({"status": result.status, "reasons": "; ".join(result.reasons),
-                "quality": quality_weight(result), "enrollable": float(enrollable(result)),
+                "quality": quality_weight(result), "enrollable": bool(enrollable(result)),
                 "method": result.method,
                 "model_fingerprint": result.model_fingerprint,
                 "camera_source": result.camera.get("source", "")})

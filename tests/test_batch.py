@@ -32,6 +32,7 @@ def test_a_folder_into_a_table_with_a_row_per_scan(people, tmp_path):
     assert list(frame.status) == ["ok", "ok", "ok", "error"]
     assert "not a readable image" in frame.reasons[3]
     assert {"a1", "a20", "rotation_y_deg", "fit_s", "camera_source"} <= set(frame.columns)
+    assert frame.enrollable.dtype == bool and list(frame.enrollable) == [True, True, True, False]
     assert not journal_path(table).exists()
 
 
