@@ -54,15 +54,22 @@ def read_rows(table: Path) -> list[dict]:
     if table.exists():
         frame = read_fit_table(table)
         rows.extend(frame.to_dict("records"))
+    return rows + journal_rows(table)
+
+
+def journal_rows(table: Path) -> list[dict]:
+    """The rows of the table's journal, if any (a torn or unreadable line is dropped)."""
     journal = journal_path(table)
-    if journal.exists():
-        for line in journal.read_text(errors="replace").splitlines():
-            try:
-                row = json.loads(line)
-            except ValueError:
-                continue  # the line a killed run was writing
-            if isinstance(row, dict) and isinstance(row.get("scan"), str):
-                rows.append(row)
+    if not journal.exists():
+        return []
+    rows = []
+    for line in journal.read_text(errors="replace").splitlines():
+        try:
+            row = json.loads(line)
+        except ValueError:
+            continue  # the line a killed run was writing
+        if isinstance(row, dict) and isinstance(row.get("scan"), str):
+            rows.append(row)
     return rows
 
 
@@ -192,7 +199,7 @@ def fit_to_table(paths, table, model_path="default", options=None, *, intrinsics
                 raise InputError(f"{table}: {mismatch}: resume with the settings it was made "
                                  f"with, or write another table")
         if not resume:
-            left = sum(1 for line in journal.read().splitlines() if line.strip())
+            left = len(journal_rows(table))
             if left:  # an interrupted run's finished fits: never dropped unasked
                 raise InputError(f"{table}: an interrupted run left {left} finished fit(s) in "
                                  f"{journal_path(table)}: --resume keeps them; delete that file "
@@ -233,12 +240,12 @@ def fit_to_table(paths, table, model_path="default", options=None, *, intrinsics
         rows = sorted(finished.values(), key=lambda r: order.get(scan_key(r["scan"]), len(order)))
         if rows and all(r.get("status") == "error" for r in rows) and not table.exists():
             # bad input only: no table (as one unreadable scan writes no JSON)
-            journal_path(table).unlink(missing_ok=True)
+            _remove_own(journal)
             raise InputError(f"{table}: not written: none of the {len(rows)} scans could be read "
                              f"(the first: {rows[0]['reasons']})")
         frame = pd.DataFrame(rows)
         write_fit_table(frame, table)
-        journal_path(table).unlink(missing_ok=True)
+        _remove_own(journal)
         return frame
     finally:
         _release(journal, table)
@@ -270,22 +277,37 @@ def _locked_journal(table: Path):
             raise InputError(f"{table}: another pointface run is writing this table (its journal "
                              f"{journal_path(table)} is locked); wait for it or choose another "
                              "--table") from None
-        try:  # the run before us may have finished and removed the file we opened: open anew
-            if os.stat(journal.name).st_ino == os.fstat(journal.fileno()).st_ino:
-                break
-        except FileNotFoundError:
-            pass
-        journal.close()
+        if _still_named(journal):
+            break
+        journal.close()  # the run before us finished and removed the file we opened: open anew
+    else:
+        raise InputError(f"{table}: other pointface runs keep replacing its journal "
+                         f"{journal_path(table)}; wait for them or choose another --table")
     journal.seek(0)
     return journal
 
 
-def _release(journal, table: Path) -> None:
-    """Close (and so unlock) the journal; an empty one is removed (nothing was fitted into it)."""
+def _still_named(journal) -> bool:
+    """Whether the journal's path still names the file this run holds open (and locked)."""
     try:
-        empty = os.path.exists(journal.name) and os.path.getsize(journal.name) == 0
-        if empty:
-            os.unlink(journal.name)
+        return os.stat(journal.name).st_ino == os.fstat(journal.fileno()).st_ino
+    except FileNotFoundError:
+        return False
+
+
+def _remove_own(journal) -> None:
+    """Remove the journal this run holds locked, and never a file another run has put at its
+    path since (only the holder of the lock removes it, so one run's journal cannot be another's)."""
+    if _still_named(journal):
+        os.unlink(journal.name)
+
+
+def _release(journal, table: Path) -> None:
+    """Close (and so unlock) the journal; left empty (nothing was fitted into it), it is removed."""
+    try:
+        journal.flush()
+        if os.fstat(journal.fileno()).st_size == 0:
+            _remove_own(journal)
     finally:
         journal.close()
 

@@ -32,6 +32,9 @@ class PointfaceGroup(click.Group):
         extra.pop("standalone_mode", None)
         try:
             code = super().main(args, prog_name, standalone_mode=False, **extra)
+        except click.exceptions.NoArgsIsHelpError as exc:  # a bare `pointface`: its help, as click shows it
+            exc.show()
+            sys.exit(exc.exit_code)
         except click.UsageError as exc:
             command = exc.ctx.command_path if exc.ctx else "pointface"
             click.echo(f"pointface: error: {exc.format_message()} (see {command} --help)", err=True)
@@ -81,7 +84,7 @@ def _model_option(f):
                              "'procedural' (pointface's synthetic model).")(command)
 
 
-SEED = click.IntRange(0, 2**32 - 1)  # what numpy's and nlopt's generators take
+SEED = click.IntRange(0, 2**32 - 1)  # what numpy's generators take (nlopt's is seeded per phase from it)
 
 
 def _fit_options(f):
@@ -413,13 +416,15 @@ def _fit_batch(paths, table_path, model_path, intrinsics, preprocessing, setting
     except KeyboardInterrupt:
         if table_path is None:
             raise
-        from .batch import journal_path
+        from .batch import journal_path, journal_rows
 
         if bar:
             bar.close()
             bar = None
-        click.echo(f"pointface: interrupted: {len(statuses)} finished fit(s) are kept in "
-                   f"{journal_path(table_path)}; the same command with --resume goes on", err=True)
+        kept = [r for r in journal_rows(table_path) if r.get("status") != "error"]  # what --resume keeps
+        click.echo("pointface: interrupted: " + (
+            f"{len(kept)} finished fit(s) are kept in {journal_path(table_path)}; the same command "
+            "with --resume goes on" if kept else "no finished fit is kept"), err=True)
         sys.exit(130)
     finally:
         if bar:
@@ -942,7 +947,10 @@ def gallery_export(output, db_path):
     outputs = OutputPlan(output=(output, TABLE))
     table = _open_gallery(db_path).to_frame()
     if str(output) == "-":  # for a pipe: the table alone on standard output
-        click.echo(table.to_csv(index=False), nl=False)
+        try:
+            click.echo(table.to_csv(index=False), nl=False)
+        except OSError as exc:
+            raise PointfaceError(f"standard output: could not write the table ({exc.strerror or exc})") from None
         return
     with outputs:
         table.to_csv(outputs["output"], index=False)

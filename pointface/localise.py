@@ -50,8 +50,10 @@ NOSE_SPACING_MM = 30.0       # candidates closer than this are one candidate
 NEARNESS_WINDOW_MM = 60.0    # nearness is judged against the nearest point this close around
 NOSE_NEARNESS = 0.5          # prominence traded per mm behind that nearest point
 MIN_PROMINENCE_MM = 1.5
-# The localiser ranks candidates by prominence less this many times the depth noise around them
-# (`_local_noise`; the fit's nose checks do not): the true nose was among a frame's 10
+# The localiser's frontal pass scores candidates by prominence less this many times the depth
+# noise around them (`_local_noise`), and that score is also what the MIN_PROMINENCE_MM cut and
+# the verifier's prominence bonus see (the fit's nose checks and the profile pass use plain
+# prominence): the true nose was among a frame's 10
 # candidates on 320 -> 321 of 324 real crops (the first on 53 -> 60, among the first three on
 # 203 -> 225) and on 48 -> 53 of 60 frames of an outside evaluator's simulator turned less than
 # 45 deg (two noise levels; docs/architecture.md, session 19).
@@ -226,7 +228,7 @@ def nose_candidates(depth: DepthMap, labels: np.ndarray, max_candidates: int,
                     axis=None, frame_edges: bool = True, mapper=map,
                     noise_penalty: float = 0.0) -> list[tuple[float, int, int]]:
     """(prominence mm, u, v) of the most prominent points of every head-sized segment, best
-    first. Prominence: the segment's mean depth around the point (Gaussian, NOSE_CONTEXT_MM)
+    first (with a noise_penalty, the prominence less it). Prominence: the segment's mean depth around the point (Gaussian, NOSE_CONTEXT_MM)
     minus the point's depth, less NOSE_NEARNESS per mm behind the nearest point close around
     (hair on a forehead tilted forward, a chin on a bowed head stand out too, but lie further
     back than the nose or are wider).

@@ -101,7 +101,8 @@ def depth_from_points(points, *, size: tuple[int, int] | None = None,
                          f"{100 * empty:.0f} % of the pixels inside it are empty at fx {k.fx:g} "
                          "px; give a camera no finer than its points (--intrinsics or a sidecar: "
                          "the one it was taken with, e.g. kinect-v2, or a smaller focal length "
-                         "for a thinned cloud), or none to have it estimated from the points")
+                         "for a thinned cloud)"
+                         + (", or none to have it estimated from the points" if intrinsics else ""))
     return depth, Intrinsics(k.fx, k.fy, k.cx, k.cy, depth.shape[1], depth.shape[0])
 
 
@@ -162,7 +163,12 @@ def cloud_camera(points_mm: np.ndarray, size: tuple[int, int] | None) -> tuple[I
     spacing (`spacing_focal`)."""
     if size is not None:
         return estimate_intrinsics(points_mm, size), "estimated from the organised point cloud"
-    if _empty_share(_z_buffer(points_mm, KINECT_V1) > 0) <= MAX_EMPTY_SHARE:
+    try:
+        preset = _z_buffer(points_mm, KINECT_V1)
+    except InputError:
+        raise InputError("no point of the cloud lies in the Kinect v1 preset's image: give the "
+                         "camera it was taken with (--intrinsics or a sidecar)") from None
+    if _empty_share(preset > 0) <= MAX_EMPTY_SHARE:
         return KINECT_V1, DEFAULT_SOURCE
     from dataclasses import replace
 

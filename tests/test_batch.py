@@ -281,3 +281,26 @@ def test_a_bad_scheduler_is_one_line_and_leaves_no_journal(people, tmp_path):
         assert out.exit_code == 2 and out.output.count("\n") == 1, out.output
         assert f"--scheduler {scheduler}: expected" in out.output
         assert not journal_path(table).exists() and not table.exists()
+
+
+def test_a_finished_run_never_removes_the_journal_of_the_run_after_it(tmp_path):
+    from pointface.batch import _locked_journal, _release, _remove_own
+
+    table = tmp_path / "fits.csv"
+    first = _locked_journal(table)
+    first.write('{"scan": "a.png", "status": "ok"}\n')
+    first.flush()
+    _remove_own(first)  # the first run has written its table
+    second = _locked_journal(table)  # the next run starts before the first has closed
+    _release(first, table)
+    assert journal_path(table).exists() and not second.closed
+    second.write('{"scan": "b.png", "status": "ok"}\n')
+    _release(second, table)
+    assert '"b.png"' in journal_path(table).read_text()
+
+
+def test_an_undecodable_journal_is_no_traceback(people, tmp_path):
+    table = tmp_path / "fits.csv"
+    journal_path(table).write_bytes(b"\xff\xfe\n")
+    out = CliRunner().invoke(cli, ["fit", str(people / "bob" / "broken.png"), "--table", str(table)])
+    assert out.exit_code == 2 and "Traceback" not in out.output and out.exception.__class__ is SystemExit

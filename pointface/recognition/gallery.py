@@ -73,8 +73,6 @@ def default_path() -> Path:
     return Path(env) if env else Path(platformdirs.user_data_dir("pointface")) / "gallery.sqlite"
 
 
-
-
 def printable(name: str) -> str:
     """A stored name as it may be printed on one line: control characters (a newline would forge
     a row of `gallery list`) escaped, everything else as given."""
