@@ -39,6 +39,91 @@ def pcd_size(path: Path) -> tuple[int, int] | None:
     return None
 
 
+PLY_TYPE_BYTES = {"char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2, "ushort": 2,
+                  "uint16": 2, "int": 4, "int32": 4, "uint": 4, "uint32": 4, "float": 4,
+                  "float32": 4, "double": 8, "float64": 8}
+
+
+def cut_short(path: Path) -> str | None:
+    """Why a .ply / .pcd file holds fewer points than its header says (cut short, damaged), or
+    None: Open3D reads such a file with the missing points at (0, 0, 0) and only prints a
+    warning, and a half face would then be fitted as if it were the scan."""
+    with open(path, "rb") as f:
+        data = f.read()
+    if path.suffix.lower() == ".ply":
+        end = data.find(b"end_header")
+        if not data.startswith(b"ply") or end < 0:
+            return None  # not a PLY header Open3D could read either: its own error follows
+        body = data[data.index(b"\n", end) + 1:] if b"\n" in data[end:] else b""
+        lines = data[:end].decode("ascii", "replace").splitlines()
+        form = next((l.split()[1] for l in lines if l.startswith("format")), "")
+        elements = []  # (name, count, bytes per row or None when a row has a list)
+        for line in lines:
+            words = line.split()
+            if words[:1] == ["element"] and len(words) == 3:
+                elements.append([words[1], int(words[2]), 0])
+            elif words[:1] == ["property"] and elements and elements[-1][2] is not None:
+                elements[-1][2] = None if words[1] == "list" else elements[-1][2] + PLY_TYPE_BYTES.get(words[1], 0)
+        vertices = next((count for name, count, _ in elements if name == "vertex"), 0)
+        if form == "ascii":
+            rows = sum(1 for line in body.splitlines() if line.strip())
+            if rows < vertices:
+                return f"cut short or damaged: {rows} rows after the header, {vertices} vertices declared"
+        else:
+            needed = 0
+            for name, count, row in elements:  # the vertices' bytes, and whatever fixed rows precede them
+                if row is None:
+                    break
+                needed += count * row
+                if name == "vertex":
+                    if len(body) < needed:
+                        return (f"cut short or damaged: {len(body)} bytes after the header, "
+                                f"{needed} needed for its {vertices} vertices")
+                    break
+        return None
+    header, fields = {}, ("FIELDS", "SIZE", "COUNT", "POINTS", "DATA")
+    offset = 0
+    for line in data.split(b"\n"):
+        offset += len(line) + 1
+        words = line.decode("ascii", "replace").split()
+        if words and words[0] in fields:
+            header[words[0]] = words[1:]
+        if words[:1] == ["DATA"]:
+            break
+    try:
+        points = int(header["POINTS"][0])
+        form = header["DATA"][0]
+        row = sum(int(s) * int(c) for s, c in zip(header["SIZE"], header.get("COUNT", ["1"] * len(header["SIZE"]))))
+    except (KeyError, IndexError, ValueError):
+        return None
+    body = data[offset:]
+    if form == "ascii":
+        rows = sum(1 for line in body.splitlines() if line.strip())
+        if rows < points:
+            return f"cut short or damaged: {rows} rows after the header, {points} points declared"
+    elif form == "binary" and len(body) < points * row:
+        return f"cut short or damaged: {len(body)} bytes after the header, {points * row} needed for its {points} points"
+    return None
+
+
+def _quietly(call):
+    """Run `call` with Open3D's and its C readers' messages kept off stderr (pointface says
+    what went wrong, in one line)."""
+    import os
+    import sys
+
+    o3d = open3d()
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as null, o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            os.dup2(null.fileno(), 2)
+            return call()
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 def read_cloud(path) -> tuple[np.ndarray, tuple[int, int] | None]:
     """Points (n, 3) as stored (NaN kept) and the organised (width, height), or None."""
     o3d = open3d()
@@ -46,9 +131,13 @@ def read_cloud(path) -> tuple[np.ndarray, tuple[int, int] | None]:
     path = Path(path)
     try:
         size = pcd_size(path) if path.suffix.lower() == ".pcd" else None
+        short = cut_short(path)
     except (OSError, ValueError, IndexError):
-        raise InputError(f"{path}: not a readable PCD header") from None
-    cloud = o3d.io.read_point_cloud(str(path), remove_nan_points=False, remove_infinite_points=False)
+        raise InputError(f"{path}: not a readable {path.suffix} header") from None
+    if short:
+        raise InputError(f"{path}: {short}")
+    cloud = _quietly(lambda: o3d.io.read_point_cloud(str(path), remove_nan_points=False,
+                                                     remove_infinite_points=False))
     points = np.asarray(cloud.points, dtype=np.float64)
     if len(points) == 0:
         raise InputError(f"{path}: no points in this point cloud (or not a readable {path.suffix} file)")
@@ -115,6 +204,10 @@ def _z_buffer(points_mm: np.ndarray, k: Intrinsics) -> np.ndarray:
     inside = (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
     if not inside.any():
         raise InputError("no point of the cloud projects into the image with these intrinsics")
+    if inside.mean() < 0.5:  # a cut edge would pass for holes: say what is wrong
+        raise InputError(f"{100 * (1 - inside.mean()):.0f} % of the cloud's points fall outside the "
+                         f"{width}x{height} image at fx {k.fx:g}, cx {k.cx:g}, cy {k.cy:g} px; give "
+                         "the camera it was taken with (--intrinsics or a sidecar)")
     depth = np.full((height, width), np.inf)
     np.minimum.at(depth, (uv[inside, 1], uv[inside, 0]), z[inside])  # the nearest point wins
     depth[np.isinf(depth)] = 0.0
@@ -145,6 +238,8 @@ def spacing_focal(points_mm: np.ndarray) -> float:
     from scipy.spatial import cKDTree
 
     good = points_mm[np.isfinite(points_mm).all(axis=1) & (points_mm[:, 2] > 0)]
+    # a cloud merged from two captures or written twice holds every point again: one each
+    good = good[np.sort(np.unique(np.round(good, 1), axis=0, return_index=True)[1])]
     if len(good) < 100:
         raise InputError("too few points in the cloud to estimate a camera for it")
     sample = good[::max(1, len(good) // SPACING_SAMPLE)]
@@ -163,16 +258,15 @@ def cloud_camera(points_mm: np.ndarray, size: tuple[int, int] | None) -> tuple[I
     spacing (`spacing_focal`)."""
     if size is not None:
         return estimate_intrinsics(points_mm, size), "estimated from the organised point cloud"
-    try:
-        preset = _z_buffer(points_mm, KINECT_V1)
-    except InputError:
-        raise InputError("no point of the cloud lies in the Kinect v1 preset's image: give the "
-                         "camera it was taken with (--intrinsics or a sidecar)") from None
-    if _empty_share(preset > 0) <= MAX_EMPTY_SHARE:
+    if _empty_share(_z_buffer(points_mm, KINECT_V1) > 0) <= MAX_EMPTY_SHARE:
         return KINECT_V1, DEFAULT_SOURCE
     from dataclasses import replace
 
     focal = min(spacing_focal(points_mm), KINECT_V1.fx)
+    for _ in range(5):  # an uneven cloud (randomly thinned) can still be a sieve: coarser then
+        if _empty_share(_z_buffer(points_mm, replace(KINECT_V1, fx=focal, fy=focal)) > 0) <= MAX_EMPTY_SHARE:
+            break
+        focal *= 0.8
     return (replace(KINECT_V1, fx=focal, fy=focal),
             "estimated from the point cloud's spacing: the Kinect v1 preset is finer than its points")
 

@@ -97,3 +97,34 @@ def test_a_fit_without_a_face_has_no_mesh_to_give(procedural_model):
     assert result.status == "no-face"
     with pytest.raises(FitFailed, match="no fitted face"):
         result.to_open3d(procedural_model)
+
+
+def test_a_cloud_file_cut_short_is_bad_input_not_half_a_face(tmp_path, synthetic_scan):
+    """Open3D reads a truncated PLY or PCD with the missing points at the origin and only warns."""
+    from pointface.errors import InputError
+    from pointface.open3d_module import open3d
+
+    o3d = open3d()
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(_cloud_of(synthetic_scan[0])))
+    for name, ascii_ in (("whole.ply", False), ("whole.pcd", True)):
+        o3d.io.write_point_cloud(str(tmp_path / name), cloud, write_ascii=ascii_)
+        data = (tmp_path / name).read_bytes()
+        cut = tmp_path / f"cut{name[5:]}"
+        cut.write_bytes(data[:len(data) // 2])
+        load_depth(tmp_path / name)  # the whole file reads
+        with pytest.raises(InputError, match=f"{cut}: cut short or damaged"):
+            load_depth(cut)
+
+
+def test_a_camera_is_estimated_for_a_cloud_given_twice_and_an_off_axis_cloud_is_named(synthetic_scan):
+    from pointface.errors import InputError
+    from pointface.pointcloud import cloud_camera
+
+    points = _cloud_of(synthetic_scan[0]) * 1000.0
+    sparse = points[::4]  # sparser than the Kinect v1 preset: a camera from the spacing
+    once, source = cloud_camera(sparse, None)
+    assert "spacing" in source
+    twice, _ = cloud_camera(np.concatenate([sparse, sparse]), None)  # written twice, or merged
+    assert twice.fx == pytest.approx(once.fx, rel=0.02)
+    with pytest.raises(InputError, match="of the cloud's points fall outside the 640x480 image"):
+        cloud_camera(points + [1500.0, 0.0, 0.0], None)
