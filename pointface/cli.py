@@ -756,7 +756,8 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
                    "gallery to a 5 % false-rejection rate; 0: as likely the person as anyone).")
 @click.option("--fuse", is_flag=True,
               help="The probes are frames of one person: answer once. The classifier judges "
-                   "their quality-weighted mean identity, the gate their mean evidence.")
+                   "their quality-weighted mean identity, the gate their mean evidence; frames "
+                   "without a plausible face are left out and named in the answer's notes.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path),
               help="Write a list with one object per answer ('-' for stdout).")
 @click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,

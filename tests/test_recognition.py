@@ -4,6 +4,7 @@ import threading
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 import pytest
 from click.testing import CliRunner
 from sklearn.utils.estimator_checks import check_estimator
@@ -440,6 +441,13 @@ def test_enrol_identify_cli_end_to_end(tmp_path):
                               "--db", db, "--json", "-"])
     fused = json.loads(out.output)
     assert out.exit_code == 0 and len(fused) == 1 and fused[0]["best_match"] == "bob"
+    flat = tmp_path / "flat.png"  # a wall: no face, left out of the fused answer and named in it
+    Image.fromarray(np.full((480, 640), 900, np.uint16)).save(flat)
+    out = runner.invoke(cli, ["identify", "--fuse", str(tmp_path / "bob1.png"), str(flat), "--db", db,
+                              "--json", "-"])
+    fused = json.loads(out.output)
+    assert out.exit_code == 0 and len(fused) == 1 and fused[0]["best_match"] == "bob"
+    assert any("left out, no plausible face" in n and "flat.png" in n for n in fused[0]["notes"])
     out = runner.invoke(cli, ["gallery", "export", str(tmp_path / "fits.csv"), "--db", db])
     assert out.exit_code == 0 and (tmp_path / "fits.csv").read_text().startswith("person,")
 

@@ -280,8 +280,10 @@ def identify_files(gallery: Gallery, paths, acquisition: Acquisition = Acquisiti
                    target_frr: float = DEFAULT_FRR, fuse: bool = False, workers: int = 1,
                    on_done=None) -> list[ProbeAnswer]:
     """Fit each probe with the gallery's settings and identify it (or, with `fuse`, answer once
-    for all of them: a short sequence of one person, fused by quality). A probe without a
-    plausible face answers "no face", never a person."""
+    for all of them: a short sequence of one person, fused by quality; frames without a
+    plausible face are left out and named in the answer's notes). A probe without a plausible
+    face answers "no face", never a person. An unreadable probe is an answer with status
+    "error" (fused or not)."""
     from ..dataset import quality_weight
     from ..fitting.result import describe_failure
     from ..pipeline import fit_many
@@ -311,14 +313,22 @@ def identify_files(gallery: Gallery, paths, acquisition: Acquisition = Acquisiti
             answers.append(ProbeAnswer(path, None, result.status, (describe_failure(result),), (result,)))
         else:
             good.append((path, result))
-    if fuse:
+    if fuse:  # one answer for the sequence; unreadable frames stay answers of their own (bad input)
+        faceless = [a for a in answers if a.status != "error"]
+        unreadable = [a for a in answers if a.status == "error"]
         if not good:
-            return answers
+            if not faceless:
+                return unreadable
+            return [ProbeAnswer(", ".join(a.scan for a in faceless), None, faceless[0].status,
+                                tuple(f"{a.scan}: {a.reasons[0]}" for a in faceless),
+                                tuple(f for a in faceless for f in a.fits))] + unreadable
         X = np.array([identity_vector(r, identity) for _, r in good])
         w = np.array([quality_weight(r) for _, r in good])
         match = identifier.identify_fused(X, w, threshold)
-        return [_with_pose_note(ProbeAnswer(", ".join(p for p, _ in good), match, "ok", (),
-                                            tuple(r for _, r in good)), gallery, {})] + answers
+        fused = _with_pose_note(ProbeAnswer(", ".join(p for p, _ in good), match, "ok", (),
+                                            tuple(r for _, r in good)), gallery, {})
+        left_out = tuple(f"left out, no plausible face: {a.scan} ({a.reasons[0]})" for a in faceless)
+        return [replace(fused, notes=fused.notes + left_out)] + unreadable
     matches = identifier.identify(np.array([identity_vector(r, identity) for _, r in good]),
                                   threshold) if good else []
     enrolled = {}
