@@ -86,7 +86,8 @@ def check_depth_map(array, *, source: str = "<array>", intrinsics: Intrinsics | 
     if intrinsics is not None and intrinsics.width and intrinsics.height:
         if depth.shape != (intrinsics.height, intrinsics.width):
             raise InputError(f"{source}: shape {depth.shape} does not match the intrinsics' "
-                             f"{intrinsics.width}x{intrinsics.height} pixels (pass --intrinsics)")
+                             f"{intrinsics.width}x{intrinsics.height} pixels (give its camera: "
+                             "--intrinsics, a sidecar, or intrinsics= in Python)")
     valid = depth > 0
     if valid.sum() < MIN_VALID_PIXELS:
         raise InputError(f"{source}: only {int(valid.sum())} pixels have depth "
