@@ -257,15 +257,15 @@ def scan_key(path) -> str:
 
 
 def _locked_journal(table: Path):
-    """The table's journal, opened for reading and appending and locked for this run: a second
-    run on the same table is refused while one writes it (each would drop the other's rows)."""
+    """The table's journal, opened for appending and locked for this run: a second run on the
+    same table is refused while one writes it (each would drop the other's rows)."""
     try:
         import fcntl
     except ImportError:  # not POSIX: no lock to take
         fcntl = None
     for _ in range(3):
         try:
-            journal = open(journal_path(table), "a+", encoding="utf-8")
+            journal = open(journal_path(table), "a", encoding="utf-8")
         except OSError as exc:
             raise InputError(f"{journal_path(table)}: cannot write the journal ({exc.strerror})") from None
         if fcntl is None:
@@ -283,7 +283,6 @@ def _locked_journal(table: Path):
     else:
         raise InputError(f"{table}: other pointface runs keep replacing its journal "
                          f"{journal_path(table)}; wait for them or choose another --table")
-    journal.seek(0)
     return journal
 
 

@@ -5,7 +5,7 @@ so that `pointface --help` answers at once.
 """
 from __future__ import annotations
 
-from .threads import single_threaded_defaults
+from .threads import MAX_WORKERS, single_threaded_defaults
 
 single_threaded_defaults()  # before numpy or Open3D load: see threads.py
 
@@ -255,7 +255,7 @@ def cli():
                    "(and rows whose identity surface is of an older version).")
 @click.option("--person-from-folder", is_flag=True,
               help="With --table: fill the person column with each scan's folder name.")
-@click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,
+@click.option("--workers", type=click.IntRange(1, MAX_WORKERS), default=1, show_default=True,
               help="Many scans: fit in this many local processes.")
 @click.option("--scheduler", metavar="ADDRESS", default=None,
               help="Many scans: fit on a Dask cluster (tcp://host:8786, or local:N for N local "
@@ -657,7 +657,7 @@ def _acquisition(model_path, intrinsics, method, components, near, far, band, ro
                    "face above the mouth, heights over the mean face in 10 mm cells) or "
                    "coefficients (the fitted shape coefficients, as in the thesis). Fixed by the "
                    "first enrolment.")
-@click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,
+@click.option("--workers", type=click.IntRange(1, MAX_WORKERS), default=1, show_default=True,
               help="Fit scans in this many parallel processes.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 def enrol(person, scans, db_path, model_path, intrinsics, method, components, near, far, band,
@@ -760,7 +760,7 @@ def enrol(person, scans, db_path, model_path, intrinsics, method, components, ne
                    "without a plausible face are left out and named in the answer's notes.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path),
               help="Write a list with one object per answer ('-' for stdout).")
-@click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,
+@click.option("--workers", type=click.IntRange(1, MAX_WORKERS), default=1, show_default=True,
               help="Fit probes in this many parallel processes.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 def identify(probes, db_path, model_path, intrinsics, method, components, near, far, band, roi,
@@ -990,7 +990,7 @@ def gallery_export(output, db_path):
               help="What is compared: the identity surface (the measured face above the mouth) "
                    "or the fitted shape coefficients (the thesis's).")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
-@click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,
+@click.option("--workers", type=click.IntRange(1, MAX_WORKERS), default=1, show_default=True,
               help="Fit FOLDER's scans in this many parallel processes.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, components, intrinsics,

@@ -51,10 +51,9 @@ def scans_unlike_folder(fits, folder) -> str | None:
     held = {key(p) for p in fits.scan.astype(str)}
     if held != set(frames):
         missing, extra = len(set(frames) - held), len(held - set(frames))
-        return (f"it holds the fits of other scans than {folder}'s ("
-                + ", ".join(part for part in (f"{missing} of the folder's {len(frames)} scans have no row" if missing else "",
-                                              f"{extra} of its rows are of scans the folder does not have" if extra else "")
-                            if part) + ")")
+        parts = ([f"{missing} of the folder's {len(frames)} scans have no row"] if missing else []) \
+            + ([f"{extra} of its rows are of scans the folder does not have"] if extra else [])
+        return f"it holds the fits of other scans than {folder}'s ({', '.join(parts)})"
     if "sha256" in fits:  # tables written before session 19 have no hashes: names only
         changed = [scan for scan, sha in zip(fits.scan.astype(str), fits.sha256)
                    if isinstance(sha, str) and sha != scan_sha256(frames[key(scan)])]

@@ -228,8 +228,9 @@ def nose_candidates(depth: DepthMap, labels: np.ndarray, max_candidates: int,
                     axis=None, frame_edges: bool = True, mapper=map,
                     noise_penalty: float = 0.0) -> list[tuple[float, int, int]]:
     """(prominence mm, u, v) of the most prominent points of every head-sized segment, best
-    first (with a noise_penalty, the prominence less it). Prominence: the segment's mean depth around the point (Gaussian, NOSE_CONTEXT_MM)
-    minus the point's depth, less NOSE_NEARNESS per mm behind the nearest point close around
+    first (with a noise_penalty, the prominence less it). Prominence: the segment's mean depth
+    around the point (Gaussian, NOSE_CONTEXT_MM) minus the point's depth, less NOSE_NEARNESS
+    per mm behind the nearest point close around
     (hair on a forehead tilted forward, a chin on a bowed head stand out too, but lie further
     back than the nose or are wider).
 

@@ -141,16 +141,15 @@ def local_pool(workers: int):
                                initializer=worker_defaults, initargs=(thread_settings(),))
 
 
-MAX_LOCAL_WORKERS = 64  # as --workers
-
-
 def check_scheduler(scheduler: str) -> None:
     """Refuse a --scheduler that is neither local:N (1 <= N <= 64) nor a host:port address,
     before anything is started or written."""
+    from .threads import MAX_WORKERS
+
     if scheduler.startswith("local:"):
         count = scheduler.split(":", 1)[1]
-        if not count.isdigit() or not 1 <= int(count) <= MAX_LOCAL_WORKERS:
-            raise InputError(f"--scheduler {scheduler}: expected local:N with 1 <= N <= {MAX_LOCAL_WORKERS}")
+        if not count.isdigit() or not 1 <= int(count) <= MAX_WORKERS:
+            raise InputError(f"--scheduler {scheduler}: expected local:N with 1 <= N <= {MAX_WORKERS}")
         return
     from urllib.parse import urlsplit
 

@@ -10,6 +10,7 @@ camera whose focal length matches their spacing (`cloud_camera`). Coordinates in
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -22,18 +23,28 @@ CLOUD_SUFFIXES = (".pcd", ".ply")
 METRES_IF_BELOW = 20.0  # a median depth below this is in metres (no sensor sees faces at 20 mm)
 
 
+def _header(f, last: bytes, limit: int = 200) -> tuple[list[list[str]], int]:
+    """The words of each header line of an open .pcd / .ply file up to and including the line
+    starting with `last` (DATA, end_header), and the byte offset of the body after it."""
+    lines, offset = [], 0
+    for line in iter(lambda: f.readline(1024), b""):
+        offset += len(line)
+        words = line.decode("ascii", "replace").split()
+        lines.append(words)
+        if line.startswith(last) or len(lines) >= limit:
+            break
+    return lines, offset
+
+
+def _field(lines, name):
+    return next((words[1:] for words in lines if words[:1] == [name]), None)
+
+
 def pcd_size(path: Path) -> tuple[int, int] | None:
     """(width, height) from a PCD header, or None when the file is not an organised PCD."""
-    width = height = None
     with open(path, "rb") as f:
-        for _ in range(20):  # the header is a dozen text lines
-            line = f.readline(256).decode("ascii", "replace").strip()
-            if line.startswith("WIDTH"):
-                width = int(line.split()[1])
-            elif line.startswith("HEIGHT"):
-                height = int(line.split()[1])
-            elif line.startswith("DATA"):
-                break
+        lines, _ = _header(f, b"DATA", limit=20)  # the header is a dozen text lines
+    width, height = (int(_field(lines, k)[0]) if _field(lines, k) else None for k in ("WIDTH", "HEIGHT"))
     if width and height and height > 1:
         return width, height
     return None
@@ -48,68 +59,60 @@ def cut_short(path: Path) -> str | None:
     """Why a .ply / .pcd file holds fewer points than its header says (cut short, damaged), or
     None: Open3D reads such a file with the missing points at (0, 0, 0) and only prints a
     warning, and a half face would then be fitted as if it were the scan."""
+    ply = path.suffix.lower() == ".ply"
     with open(path, "rb") as f:
-        data = f.read()
-    if path.suffix.lower() == ".ply":
-        end = data.find(b"end_header")
-        if not data.startswith(b"ply") or end < 0:
+        if ply and f.read(3) != b"ply":
             return None  # not a PLY header Open3D could read either: its own error follows
-        body = data[data.index(b"\n", end) + 1:] if b"\n" in data[end:] else b""
-        lines = data[:end].decode("ascii", "replace").splitlines()
-        form = next((l.split()[1] for l in lines if l.startswith("format")), "")
-        elements = []  # (name, count, bytes per row or None when a row has a list)
-        for line in lines:
-            words = line.split()
-            if words[:1] == ["element"] and len(words) == 3:
-                elements.append([words[1], int(words[2]), 0])
-            elif words[:1] == ["property"] and elements and elements[-1][2] is not None:
-                elements[-1][2] = None if words[1] == "list" else elements[-1][2] + PLY_TYPE_BYTES.get(words[1], 0)
-        vertices = next((count for name, count, _ in elements if name == "vertex"), 0)
-        if form == "ascii":
-            rows = sum(1 for line in body.splitlines() if line.strip())
-            if rows < vertices:
-                return f"cut short or damaged: {rows} rows after the header, {vertices} vertices declared"
-        else:
+        lines, offset = _header(f, b"end_header" if ply else b"DATA")
+        body_bytes = os.path.getsize(path) - offset - (3 if ply else 0)
+
+        def ascii_rows():  # the body's non-empty lines, read only for an ASCII file
+            return sum(1 for line in f if line.strip())
+
+        if ply:
+            form = (_field(lines, "format") or [""])[0]
+            elements = []  # [name, count, bytes per row, or None when a row has a list]
+            for words in lines:
+                if words[:1] == ["element"] and len(words) == 3:
+                    elements.append([words[1], int(words[2]), 0])
+                elif words[:1] == ["property"] and len(words) > 1 and elements and elements[-1][2] is not None:
+                    elements[-1][2] = None if words[1] == "list" else elements[-1][2] + PLY_TYPE_BYTES.get(words[1], 0)
+            vertices = next((count for name, count, _ in elements if name == "vertex"), 0)
+            if form == "ascii":
+                rows = ascii_rows()
+                if rows < vertices:
+                    return f"cut short or damaged: {rows} rows after the header, {vertices} vertices declared"
+                return None
             needed = 0
             for name, count, row in elements:  # the vertices' bytes, and whatever fixed rows precede them
                 if row is None:
                     break
                 needed += count * row
                 if name == "vertex":
-                    if len(body) < needed:
-                        return (f"cut short or damaged: {len(body)} bytes after the header, "
+                    if body_bytes < needed:
+                        return (f"cut short or damaged: {body_bytes} bytes after the header, "
                                 f"{needed} needed for its {vertices} vertices")
                     break
-        return None
-    header, fields = {}, ("FIELDS", "SIZE", "COUNT", "POINTS", "DATA")
-    offset = 0
-    for line in data.split(b"\n"):
-        offset += len(line) + 1
-        words = line.decode("ascii", "replace").split()
-        if words and words[0] in fields:
-            header[words[0]] = words[1:]
-        if words[:1] == ["DATA"]:
-            break
-    try:
-        points = int(header["POINTS"][0])
-        form = header["DATA"][0]
-        row = sum(int(s) * int(c) for s, c in zip(header["SIZE"], header.get("COUNT", ["1"] * len(header["SIZE"]))))
-    except (KeyError, IndexError, ValueError):
-        return None
-    body = data[offset:]
-    if form == "ascii":
-        rows = sum(1 for line in body.splitlines() if line.strip())
-        if rows < points:
-            return f"cut short or damaged: {rows} rows after the header, {points} points declared"
-    elif form == "binary" and len(body) < points * row:
-        return f"cut short or damaged: {len(body)} bytes after the header, {points * row} needed for its {points} points"
+            return None
+        try:
+            points = int(_field(lines, "POINTS")[0])
+            form = _field(lines, "DATA")[0]
+            sizes = _field(lines, "SIZE")
+            row = sum(int(s) * int(c) for s, c in zip(sizes, _field(lines, "COUNT") or ["1"] * len(sizes)))
+        except (TypeError, IndexError, ValueError):
+            return None
+        if form == "ascii":
+            rows = ascii_rows()
+            if rows < points:
+                return f"cut short or damaged: {rows} rows after the header, {points} points declared"
+        elif form == "binary" and body_bytes < points * row:
+            return f"cut short or damaged: {body_bytes} bytes after the header, {points * row} needed for its {points} points"
     return None
 
 
 def _quietly(call):
     """Run `call` with Open3D's and its C readers' messages kept off stderr (pointface says
     what went wrong, in one line)."""
-    import os
     import sys
 
     o3d = open3d()

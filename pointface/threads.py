@@ -89,6 +89,7 @@ def one_open3d_thread():
                 limit(0 if _limit_before >= _cores() else _limit_before)
 
 
+MAX_WORKERS = 64  # parallel fitting processes: --workers and --scheduler local:N
 VERIFICATION_THREADS_VARIABLE = "POINTFACE_THREADS"
 
 
