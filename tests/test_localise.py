@@ -34,7 +34,6 @@ def test_face_region_holds_the_nose(procedural_model, synthetic_scan):
 def test_nose_is_found_when_hair_is_nearer_than_the_nose(procedural_model):
     """A head tilted back under 15 mm of hair: the hair on the forehead is the nearest point of
     the scan, yet the verified hypothesis puts the nose where it is."""
-    from pointface.pose import Pose
     from pointface.synth import random_pose, synthesize
 
     coefficients = np.zeros(procedural_model.n_components)
@@ -141,6 +140,47 @@ def test_fallback_hypotheses_keep_the_tighter_residual_limit(ict_model):
     assert not result.ok or _nose_error_mm(ict_model, result, depth, label) < 20.0
 
 
+@pytest.mark.parametrize("frame", ["06.png", "15.png"])
+def test_an_open_mouth_does_not_drag_the_fit_off_the_nose(packaged_model, frame):
+    """person06/06 and 15 (mouth open): the localiser starts at the labelled nose, but the mean
+    face's closed mouth sinks into the open one and leaves the aligned nose 16-20 mm below and
+    behind it, beyond the 15 mm within which a candidate became the cue; the uncued fit slid 20 mm
+    up, pitched 17-18 deg, and was refused. The first choice's cue is now looked for across the
+    line of sight (CUE_RADIUS_MM), and the fit drawn to it fits the face."""
+    depth, label = _labelled_frame(SHARED / "data" / "kinect2-faces" / "person06" / frame)
+    result = fit(depth, packaged_model, FitOptions(components=20))
+    assert result.ok, result.reasons
+    assert result.checks["nose_cue_distance_mm"] is not None  # the cued second fit
+    assert _nose_error_mm(packaged_model, result, depth, label) < 10.0
+
+
+@pytest.mark.parametrize("yaw_deg, cued", [(0.0, True), (25.0, False)])
+def test_a_start_cue_needs_a_candidate_there_and_a_face_that_looks_at_the_camera(procedural_model,
+                                                                                 yaw_deg, cued):
+    """The second fit's cue is the hypothesis's start pixel only where the face region has a nose
+    candidate of its own and the aligned face is turned less than WIDE_CUE_MAX_YAW_DEG: turned
+    further, the point that stands out most in depth lies beside the nose tip."""
+    from pointface.fitting.fit import WIDE_CUE_MAX_YAW_DEG, _start_cue
+    from pointface.localise import face_nose_candidates
+    from pointface.synth import random_pose, synthesize
+
+    rng = np.random.default_rng(5)
+    pose = random_pose(procedural_model, procedural_model.mean, KINECT_V1, rng,
+                       yaw_deg=(yaw_deg, yaw_deg), pitch_deg=(0, 0), roll_deg=(0, 0))
+    scan, _ = synthesize(procedural_model, rng=rng, coefficients=np.zeros(procedural_model.n_components),
+                         pose=pose)
+    hypothesis, face = localise(DepthMap(check_depth_map(scan), KINECT_V1), procedural_model).faces[0]
+    assert abs(abs(hypothesis.pose.rotation_deg[1]) - yaw_deg) < WIDE_CUE_MAX_YAW_DEG - 5  # aligned as made
+    candidates = face_nose_candidates(face)
+    at_start = [c for c in candidates if abs(c[1] + face.offset[0] - hypothesis.nose_px[0]) <= 1
+                and abs(c[2] + face.offset[1] - hypothesis.nose_px[1]) <= 1]
+    assert at_start or not cued  # a frontal face's start is the region's nose candidate too
+    expected = tuple(hypothesis.nose_px) if cued else None
+    assert _start_cue(face, procedural_model, hypothesis, candidates) == expected
+    assert _start_cue(face, procedural_model, hypothesis,
+                      [c for c in candidates if c not in at_start]) is None
+
+
 def test_profile_pass_fits_a_face_the_frontal_pass_missed(packaged_model):
     """person03/48 (Kinect v2, mouth wide open, the head turning): the frontal pass's two
     hypotheses lie 30-50 px from the nose and fail; the profile pass's candidates find it, and
@@ -185,7 +225,6 @@ def test_checks_refuse_a_face_placed_beside_the_face(procedural_model, synthetic
     from pointface.fitting.icp import coarse_align
     from pointface.fitting.problem import FitProblem
     from pointface.fitting.quality import assess
-    from pointface.pose import Pose
 
     scan, _ = synthetic_scan
     found = localise(DepthMap(check_depth_map(scan), KINECT_V1), procedural_model)
@@ -205,7 +244,6 @@ def test_checks_refuse_a_face_placed_beside_the_face(procedural_model, synthetic
 def test_nose_prominence_is_high_at_the_nose_and_low_on_the_forehead(procedural_model, synthetic_scan):
     """The measure behind the fit's nose check: is there a nose in the scan where a fit put one?"""
     from pointface.localise import nose_prominence
-    from pointface.pose import Pose
 
     scan, truth = synthetic_scan
     found = localise(DepthMap(check_depth_map(scan), KINECT_V1), procedural_model)
@@ -232,7 +270,6 @@ def test_face_turned_50_to_60_degrees_is_fitted_by_the_profile_pass(packaged_mod
     candidates miss it, the candidates prominent along a turned axis find it (on 12 of 16 such
     clean scans; the hard-simulation benchmark has the harder ones)."""
     from pointface.localise import LocaliseOptions
-    from pointface.pose import Pose
     from pointface.synth import random_pose, synthesize
 
     rng = np.random.default_rng(seed)
