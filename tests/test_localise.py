@@ -11,6 +11,7 @@ from pointface.camera import KINECT_V1, load_intrinsics_json, project
 from pointface.depth import DepthMap, check_depth_map, load_depth
 from pointface.fitting import FitOptions, fit
 from pointface.localise import clean, localise, segments
+from pointface.pose import Pose
 
 DATA = Path(__file__).resolve().parents[1] / "data"   # real frames shipped with the project
 PCL = DATA / "pcl-person-kinect1" / "person_depth_mm.png"
