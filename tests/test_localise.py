@@ -145,9 +145,9 @@ def test_fallback_hypotheses_keep_the_tighter_residual_limit(ict_model):
 def test_an_open_mouth_does_not_drag_the_fit_off_the_nose(packaged_model, frame):
     """person06/06 and 15 (mouth open): the localiser starts at the labelled nose, but the mean
     face's closed mouth sinks into the open one and leaves the aligned nose 16-20 mm below and
-    behind it, beyond the 15 mm within which a candidate became the cue; the uncued fit slid 20 mm
-    up, pitched 17-18 deg, and was refused. The first choice's cue is now looked for across the
-    line of sight (CUE_RADIUS_MM), and the fit drawn to it fits the face."""
+    behind it, beyond the 15 mm within which a candidate becomes the cue; the uncued fit slides
+    20 mm up, pitches 17-18 deg, and is refused. A second fit, cued at the candidate the
+    hypothesis started from (`fit._start_cue`), fits the face."""
     depth, label = _labelled_frame(SHARED / "data" / "kinect2-faces" / "person06" / frame)
     result = fit(depth, packaged_model, FitOptions(components=20))
     assert result.ok, result.reasons
@@ -159,9 +159,9 @@ def test_an_open_mouth_does_not_drag_the_fit_off_the_nose(packaged_model, frame)
 def test_a_start_cue_needs_a_candidate_there_and_a_face_that_looks_at_the_camera(procedural_model,
                                                                                  yaw_deg, cued):
     """The second fit's cue is the hypothesis's start pixel only where the face region has a nose
-    candidate of its own and the aligned face is turned less than WIDE_CUE_MAX_YAW_DEG: turned
+    candidate of its own and the aligned face is turned less than START_CUE_MAX_YAW_DEG: turned
     further, the point that stands out most in depth lies beside the nose tip."""
-    from pointface.fitting.fit import WIDE_CUE_MAX_YAW_DEG, _start_cue
+    from pointface.fitting.fit import START_CUE_MAX_YAW_DEG, _start_cue
     from pointface.localise import face_nose_candidates
     from pointface.synth import random_pose, synthesize
 
@@ -171,7 +171,7 @@ def test_a_start_cue_needs_a_candidate_there_and_a_face_that_looks_at_the_camera
     scan, _ = synthesize(procedural_model, rng=rng, coefficients=np.zeros(procedural_model.n_components),
                          pose=pose)
     hypothesis, face = localise(DepthMap(check_depth_map(scan), KINECT_V1), procedural_model).faces[0]
-    assert abs(abs(hypothesis.pose.rotation_deg[1]) - yaw_deg) < WIDE_CUE_MAX_YAW_DEG - 5  # aligned as made
+    assert abs(abs(hypothesis.pose.rotation_deg[1]) - yaw_deg) < START_CUE_MAX_YAW_DEG - 5  # aligned as made
     candidates = face_nose_candidates(face)
     at_start = [c for c in candidates if abs(c[1] + face.offset[0] - hypothesis.nose_px[0]) <= 1
                 and abs(c[2] + face.offset[1] - hypothesis.nose_px[1]) <= 1]

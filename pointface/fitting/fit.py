@@ -22,11 +22,11 @@ from .result import FitOptions, FitResult
 
 RETRY_SCORE_MARGIN = 0.1  # later hypotheses are fitted only this close to the best one's score
 NOSE_CUE_WEIGHT = 0.1  # of the scan's nose candidate as a reference point (see fit_scan)
-# How far (mm, across the line of sight) a nose candidate may lie from the aligned mean face's
-# nose to be the cue of the first choice's fit or of a second fit (see _nose_cue, _start_cue),
-# on a face turned less than WIDE_CUE_MAX_YAW_DEG.
-CUE_RADIUS_MM = 25.0
-WIDE_CUE_MAX_YAW_DEG = 15.0
+# A second fit's cue (see _start_cue): how far (mm, across the line of sight) the aligned mean
+# face's nose may lie from the candidate the hypothesis started at, and how far (deg) the face
+# may be turned.
+START_CUE_RADIUS_MM = 25.0
+START_CUE_MAX_YAW_DEG = 15.0
 
 
 def fit(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOptions(), *,
@@ -121,7 +121,7 @@ def _fit_faces(found, model, options, range_mm, progress, common, start, located
         anchor = NOSE_ANCHOR if NOSE_ANCHOR in model.landmarks else "nose_tip"
         if options.landmarks_px is None and anchor in model.landmarks:
             candidates = face_nose_candidates(face)  # the nose check asks for them again
-            cues = [_nose_cue(face, model, hypothesis, candidates, first_choice=i == 0 and not fallback)]
+            cues = [_nose_cue(face, model, hypothesis, candidates)]
             if cues[0] is None:
                 cues.append(_start_cue(face, model, hypothesis, candidates))
         for retry, cue in enumerate(cues):
@@ -139,47 +139,39 @@ def _fit_faces(found, model, options, range_mm, progress, common, start, located
     return attempts
 
 
-def _nose_cue(face, model, hypothesis, candidates, first_choice=False):
-    """The scan pixel (u, v) the fit's nose is softly drawn to, or None: the face region's most
-    prominent nose candidate within 15 mm of the aligned mean face's nose, or for the first
-    choice (the localiser's best frontal hypothesis) within CUE_RADIUS_MM across the line of
-    sight if it is turned less than WIDE_CUE_MAX_YAW_DEG. The mean face's nose often lies 10-20
-    mm behind and below a real one (a closed mean mouth sinks into an open one), and the cue is a
-    pixel: its depth says nothing of where the fit's nose goes. Only for the first choice: on a
-    later hypothesis of a real crop (person03/32, placed on the forehead) the wider radius found
-    a candidate at the frame's top edge, and the fit drawn to it passed 124 mm off. Only on a
-    face that looks at the camera: the candidate is the point that stands out most in depth,
-    beside the nose tip on a turned face (`_start_cue`)."""
-    tip = hypothesis.pose.apply(model.mean[[model.nose_anchor]])[0]
-    if not first_choice or abs(hypothesis.pose.rotation_deg[1]) > WIDE_CUE_MAX_YAW_DEG:
-        near = nose_near(face, tip, candidates=candidates)
-        return near[1] if near is not None else None
-    near = [(p, u, v) for p, u, v in candidates if _across_mm(face, u, v, tip) <= CUE_RADIUS_MM]
-    if not near:
-        return None
-    _, u, v = max(near)
-    return u + face.offset[0], v + face.offset[1]
+def _nose_cue(face, model, hypothesis, candidates):
+    """The scan pixel (u, v) the fit's nose is softly drawn to: the face region's most
+    prominent nose candidate within 15 mm of the aligned mean face's nose, or None. (Measured
+    across the line of sight within 25 mm for the localiser's best hypothesis, session 20: 4 more
+    real crops within 10 mm, but a hard simulated face turned 43 deg whose frontal hypothesis
+    had been fitted right without a cue was held at the wrong candidate, and a later hypothesis
+    passed 169 mm off.)"""
+    near = nose_near(face, hypothesis.pose.apply(model.mean[[model.nose_anchor]])[0],
+                     candidates=candidates)
+    return near[1] if near is not None else None
 
 
 def _start_cue(face, model, hypothesis, candidates):
     """The cue of a face's second fit, after an uncued first fit failed: the candidate the
     hypothesis started at, if the face region has it too and the alignment left the mean face's
-    nose within CUE_RADIUS_MM of it across the line of sight; else None. Without it a later
-    hypothesis of a real crop whose mouth is wide open had no cue (person06/21), and such fits
-    slid 20 mm up and pitched by 18 deg. Only as a second fit: as the first, the same cue drew 4
+    nose within START_CUE_RADIUS_MM of it across the line of sight; else None. A closed mean
+    mouth sinks into an open one and leaves the aligned nose 16-20 mm below and behind a real
+    one (kinect2-faces person06/06, /15, /21, mouths wide open), beyond the 15 mm within which a
+    candidate is the first fit's cue; uncued, such fits slid 20 mm up and pitched by 18 deg.
+    Only as a second fit: as the first, the same cue drew 4
     of 100 hard simulated fits 1-10 mm further off than without it. Only for a face turned less
-    than WIDE_CUE_MAX_YAW_DEG: the candidate is the point that stands out most in depth, the
+    than START_CUE_MAX_YAW_DEG: the candidate is the point that stands out most in depth, the
     nose tip on a face that looks at the camera but up to 8 mm beside it on one turned by 30 deg
     (a hard simulated face so cued, its mean face turned 22 deg, was fitted 14 mm off and passed;
     the second fits that helped started at 2-12 deg)."""
-    if abs(hypothesis.pose.rotation_deg[1]) > WIDE_CUE_MAX_YAW_DEG:
+    if abs(hypothesis.pose.rotation_deg[1]) > START_CUE_MAX_YAW_DEG:
         return None
     u, v = hypothesis.nose_px
     du, dv = u - face.offset[0], v - face.offset[1]
     if not any(abs(cu - du) <= 1 and abs(cv - dv) <= 1 for _, cu, cv in candidates):
         return None
     tip = hypothesis.pose.apply(model.mean[[model.nose_anchor]])[0]
-    return (u, v) if _across_mm(face, du, dv, tip) <= CUE_RADIUS_MM else None
+    return (u, v) if _across_mm(face, du, dv, tip) <= START_CUE_RADIUS_MM else None
 
 
 def _across_mm(face, u, v, point_mm) -> float:
