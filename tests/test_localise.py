@@ -151,19 +151,24 @@ def test_an_open_mouth_does_not_drag_the_fit_off_the_nose(packaged_model, frame)
     depth, label = _labelled_frame(SHARED / "data" / "kinect2-faces" / "person06" / frame)
     result = fit(depth, packaged_model, FitOptions(components=20))
     assert result.ok, result.reasons
-    assert result.checks["nose_cue_distance_mm"] is not None  # the cued second fit
+    assert result.localisation["nose_cue"] == "start candidate"  # the second fit
     assert _nose_error_mm(packaged_model, result, depth, label) < 10.0
 
 
-@pytest.mark.parametrize("yaw_deg, cued", [(0.0, True), (25.0, False)])
-def test_a_start_cue_needs_a_candidate_there_and_a_face_that_looks_at_the_camera(procedural_model,
-                                                                                 yaw_deg, cued):
+@pytest.mark.parametrize("yaw_deg", [0.0, 25.0])
+def test_a_start_cue_needs_a_candidate_there_a_near_nose_and_a_face_that_looks_at_the_camera(
+        procedural_model, yaw_deg, monkeypatch):
     """The second fit's cue is the hypothesis's start pixel only where the face region has a nose
-    candidate of its own and the aligned face is turned less than START_CUE_MAX_YAW_DEG: turned
-    further, the point that stands out most in depth lies beside the nose tip."""
-    from pointface.fitting.fit import START_CUE_MAX_YAW_DEG, _start_cue
+    candidate of its own, the aligned nose lies within START_CUE_RADIUS_MM of it, and the
+    aligned face is turned at most START_CUE_MAX_YAW_DEG: turned further, the point that stands
+    out most in depth lies beside the nose tip."""
+    import importlib
+    from dataclasses import replace
+
     from pointface.localise import face_nose_candidates
     from pointface.synth import random_pose, synthesize
+
+    fit_module = importlib.import_module("pointface.fitting.fit")  # the module, not fit()
 
     rng = np.random.default_rng(5)
     pose = random_pose(procedural_model, procedural_model.mean, KINECT_V1, rng,
@@ -171,15 +176,22 @@ def test_a_start_cue_needs_a_candidate_there_and_a_face_that_looks_at_the_camera
     scan, _ = synthesize(procedural_model, rng=rng, coefficients=np.zeros(procedural_model.n_components),
                          pose=pose)
     hypothesis, face = localise(DepthMap(check_depth_map(scan), KINECT_V1), procedural_model).faces[0]
-    assert abs(abs(hypothesis.pose.rotation_deg[1]) - yaw_deg) < START_CUE_MAX_YAW_DEG - 5  # aligned as made
+    # Aligned as made, on its side of the yaw limit (0 and 25 deg are 15 and 10 deg from it).
+    assert abs(abs(hypothesis.pose.rotation_deg[1]) - yaw_deg) < 5
     candidates = face_nose_candidates(face)
     at_start = [c for c in candidates if abs(c[1] + face.offset[0] - hypothesis.nose_px[0]) <= 1
                 and abs(c[2] + face.offset[1] - hypothesis.nose_px[1]) <= 1]
-    assert at_start or not cued  # a frontal face's start is the region's nose candidate too
-    expected = tuple(hypothesis.nose_px) if cued else None
-    assert _start_cue(face, procedural_model, hypothesis, candidates) == expected
-    assert _start_cue(face, procedural_model, hypothesis,
-                      [c for c in candidates if c not in at_start]) is None
+    assert at_start  # the start is the region's nose candidate too
+    start = tuple(hypothesis.nose_px)
+    turned = yaw_deg > fit_module.START_CUE_MAX_YAW_DEG
+    assert fit_module._start_cue(face, procedural_model, hypothesis, candidates) == (None if turned else start)
+    monkeypatch.setattr(fit_module, "START_CUE_MAX_YAW_DEG", 90.0)  # only the yaw refused it
+    assert fit_module._start_cue(face, procedural_model, hypothesis, candidates) == start
+    others = [c for c in candidates if c not in at_start]
+    assert fit_module._start_cue(face, procedural_model, hypothesis, others) is None
+    x, y, z = hypothesis.pose.translation_mm
+    aside = replace(hypothesis, pose=replace(hypothesis.pose, translation_mm=(x + 30.0, y, z)))
+    assert fit_module._start_cue(face, procedural_model, aside, candidates) is None
 
 
 def test_profile_pass_fits_a_face_the_frontal_pass_missed(packaged_model):

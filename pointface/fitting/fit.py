@@ -21,7 +21,7 @@ from .quality import STATUS_IMPLAUSIBLE, STATUS_NO_FACE, STATUS_OK, assess
 from .result import FitOptions, FitResult
 
 RETRY_SCORE_MARGIN = 0.1  # later hypotheses are fitted only this close to the best one's score
-NOSE_CUE_WEIGHT = 0.1  # of the scan's nose candidate as a reference point (see fit_scan)
+NOSE_CUE_WEIGHT = 0.1  # of the scan's nose candidate as a reference point (see _fit_faces)
 # A second fit's cue (see _start_cue): how far (mm, across the line of sight) the aligned mean
 # face's nose may lie from the candidate the hypothesis started at, and how far (deg) the face
 # may be turned.
@@ -96,8 +96,10 @@ def fit_scan(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOp
                          status=STATUS_NO_FACE, reasons=frontal.reasons,
                          **{**common, "localisation": frontal.to_dict()}), None
     result, face = next(((r, f) for r, f in attempts if r.ok), attempts[0])
-    if len(attempts) > 1:
-        result = replace(result, convergence={**result.convergence, "face_hypotheses_fitted": len(attempts)},
+    if len(attempts) > 1:  # faces: distinct hypotheses; second fits: `_start_cue`'s
+        faces = len({id(f) for _, f in attempts})
+        result = replace(result, convergence={**result.convergence, "face_hypotheses_fitted": faces,
+                                              "second_fits": len(attempts) - faces},
                          timings={**result.timings, "fit_s": time.perf_counter() - start})
     return result, face
 
@@ -129,8 +131,9 @@ def _fit_faces(found, model, options, range_mm, progress, common, start, located
                 break
             attempt = (replace(options, landmarks_px={anchor: cue}, landmark_weight=NOSE_CUE_WEIGHT)
                        if cue is not None else options)
+            cued = {"nose_cue": None if cue is None else ("start candidate" if retry else "near candidate")}
             result = _fit_face(face, model, attempt, hypothesis.pose, range_mm, progress,
-                               {**common, "localisation": where}, start, located_s,
+                               {**common, "localisation": {**where, **cued}}, start, located_s,
                                nose_cue=cue is not None, nose_candidates=candidates,
                                first_choice=i == 0 and not fallback and not retry)
             attempts.append((result, face))
@@ -140,30 +143,32 @@ def _fit_faces(found, model, options, range_mm, progress, common, start, located
 
 
 def _nose_cue(face, model, hypothesis, candidates):
-    """The scan pixel (u, v) the fit's nose is softly drawn to: the face region's most
-    prominent nose candidate within 15 mm of the aligned mean face's nose, or None. (Measured
-    across the line of sight within 25 mm for the localiser's best hypothesis, session 20: 4 more
-    real crops within 10 mm, but a hard simulated face turned 43 deg whose frontal hypothesis
-    had been fitted right without a cue was held at the wrong candidate, and a later hypothesis
-    passed 169 mm off.)"""
+    """The scan pixel (u, v, original-scan pixels) the fit's nose is softly drawn to: the face
+    region's most prominent nose candidate within 15 mm (`nose_near`) of the aligned mean face's
+    nose, or None. Tried and dropped in session 20: within 25 mm across the line of sight for
+    the localiser's best hypothesis (4 more real crops within 10 mm, but a hard simulated face
+    turned 43 deg, fitted right without a cue from its frontal hypothesis, was held at a wrong
+    candidate, and a later hypothesis passed 169 mm off)."""
     near = nose_near(face, hypothesis.pose.apply(model.mean[[model.nose_anchor]])[0],
                      candidates=candidates)
     return near[1] if near is not None else None
 
 
 def _start_cue(face, model, hypothesis, candidates):
-    """The cue of a face's second fit, after an uncued first fit failed: the candidate the
-    hypothesis started at, if the face region has it too and the alignment left the mean face's
-    nose within START_CUE_RADIUS_MM of it across the line of sight; else None. A closed mean
-    mouth sinks into an open one and leaves the aligned nose 16-20 mm below and behind a real
-    one (kinect2-faces person06/06, /15, /21, mouths wide open), beyond the 15 mm within which a
-    candidate is the first fit's cue; uncued, such fits slid 20 mm up and pitched by 18 deg.
-    Only as a second fit: as the first, the same cue drew 4
-    of 100 hard simulated fits 1-10 mm further off than without it. Only for a face turned less
-    than START_CUE_MAX_YAW_DEG: the candidate is the point that stands out most in depth, the
-    nose tip on a face that looks at the camera but up to 8 mm beside it on one turned by 30 deg
-    (a hard simulated face so cued, its mean face turned 22 deg, was fitted 14 mm off and passed;
-    the second fits that helped started at 2-12 deg)."""
+    """The cue of a face's second fit, after an uncued first fit failed, or None: the pixel the
+    hypothesis started at (original-scan pixels), if the face region has a nose candidate within
+    a pixel of it (the localiser ranks the whole frame's candidates, the region has its own),
+    the alignment left the mean face's nose within START_CUE_RADIUS_MM of it across the line of
+    sight, and the aligned face is turned at most START_CUE_MAX_YAW_DEG.
+
+    A closed mean mouth sinks into an open one and leaves the aligned nose 16-20 mm below and
+    behind a real one (kinect2-faces person06/06, /15, /21, mouths wide open), beyond the 15 mm
+    within which a candidate is the first fit's cue; uncued, such fits slid 20 mm up and pitched
+    by 18 deg. Only as a second fit: as the first, the same cue drew 4 of 100 hard simulated
+    fits 1-10 mm further off (session 7 had dropped it for that). Only on a face that looks at
+    the camera: the candidate is the point that stands out most in depth, beside the nose tip on
+    a turned face (a hard simulated face so cued, its mean face turned 22 deg, was fitted 14 mm
+    off and passed; the second fits that helped started at 2-12 deg)."""
     if abs(hypothesis.pose.rotation_deg[1]) > START_CUE_MAX_YAW_DEG:
         return None
     u, v = hypothesis.nose_px
