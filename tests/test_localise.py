@@ -11,7 +11,6 @@ from pointface.camera import KINECT_V1, load_intrinsics_json, project
 from pointface.depth import DepthMap, check_depth_map, load_depth
 from pointface.fitting import FitOptions, fit
 from pointface.localise import clean, localise, segments
-from pointface.pose import Pose
 
 DATA = Path(__file__).resolve().parents[1] / "data"   # real frames shipped with the project
 PCL = DATA / "pcl-person-kinect1" / "person_depth_mm.png"
@@ -35,6 +34,7 @@ def test_face_region_holds_the_nose(procedural_model, synthetic_scan):
 def test_nose_is_found_when_hair_is_nearer_than_the_nose(procedural_model):
     """A head tilted back under 15 mm of hair: the hair on the forehead is the nearest point of
     the scan, yet the verified hypothesis puts the nose where it is."""
+    from pointface.pose import Pose
     from pointface.synth import random_pose, synthesize
 
     coefficients = np.zeros(procedural_model.n_components)
@@ -141,59 +141,6 @@ def test_fallback_hypotheses_keep_the_tighter_residual_limit(ict_model):
     assert not result.ok or _nose_error_mm(ict_model, result, depth, label) < 20.0
 
 
-@pytest.mark.parametrize("frame", ["06.png", "15.png"])
-def test_an_open_mouth_does_not_drag_the_fit_off_the_nose(packaged_model, frame):
-    """person06/06 and 15 (mouth open): the localiser starts at the labelled nose, but the mean
-    face's closed mouth sinks into the open one and leaves the aligned nose 16-20 mm below and
-    behind it, beyond the 15 mm within which a candidate becomes the cue; the uncued fit slides
-    20 mm up, pitches 17-18 deg, and is refused. A second fit, cued at the candidate the
-    hypothesis started from (`fit._start_cue`), fits the face."""
-    depth, label = _labelled_frame(SHARED / "data" / "kinect2-faces" / "person06" / frame)
-    result = fit(depth, packaged_model, FitOptions(components=20))
-    assert result.ok, result.reasons
-    assert result.localisation["nose_cue"] == "start candidate"  # the second fit
-    assert _nose_error_mm(packaged_model, result, depth, label) < 10.0
-
-
-@pytest.mark.parametrize("yaw_deg", [0.0, 25.0])
-def test_a_start_cue_needs_a_candidate_there_a_near_nose_and_a_face_that_looks_at_the_camera(
-        procedural_model, yaw_deg, monkeypatch):
-    """The second fit's cue is the hypothesis's start pixel only where the face region has a nose
-    candidate of its own, the aligned nose lies within START_CUE_RADIUS_MM of it, and the
-    aligned face is turned at most START_CUE_MAX_YAW_DEG: turned further, the point that stands
-    out most in depth lies beside the nose tip."""
-    import importlib
-    from dataclasses import replace
-
-    from pointface.localise import face_nose_candidates
-    from pointface.synth import random_pose, synthesize
-
-    fit_module = importlib.import_module("pointface.fitting.fit")  # the module, not fit()
-
-    rng = np.random.default_rng(5)
-    pose = random_pose(procedural_model, procedural_model.mean, KINECT_V1, rng,
-                       yaw_deg=(yaw_deg, yaw_deg), pitch_deg=(0, 0), roll_deg=(0, 0))
-    scan, _ = synthesize(procedural_model, rng=rng, coefficients=np.zeros(procedural_model.n_components),
-                         pose=pose)
-    hypothesis, face = localise(DepthMap(check_depth_map(scan), KINECT_V1), procedural_model).faces[0]
-    # Aligned as made, on its side of the yaw limit (0 and 25 deg are 15 and 10 deg from it).
-    assert abs(abs(hypothesis.pose.rotation_deg[1]) - yaw_deg) < 5
-    candidates = face_nose_candidates(face)
-    at_start = [c for c in candidates if abs(c[1] + face.offset[0] - hypothesis.nose_px[0]) <= 1
-                and abs(c[2] + face.offset[1] - hypothesis.nose_px[1]) <= 1]
-    assert at_start  # the start is the region's nose candidate too
-    start = tuple(hypothesis.nose_px)
-    turned = yaw_deg > fit_module.START_CUE_MAX_YAW_DEG
-    assert fit_module._start_cue(face, procedural_model, hypothesis, candidates) == (None if turned else start)
-    monkeypatch.setattr(fit_module, "START_CUE_MAX_YAW_DEG", 90.0)  # only the yaw refused it
-    assert fit_module._start_cue(face, procedural_model, hypothesis, candidates) == start
-    others = [c for c in candidates if c not in at_start]
-    assert fit_module._start_cue(face, procedural_model, hypothesis, others) is None
-    x, y, z = hypothesis.pose.translation_mm
-    aside = replace(hypothesis, pose=replace(hypothesis.pose, translation_mm=(x + 30.0, y, z)))
-    assert fit_module._start_cue(face, procedural_model, aside, candidates) is None
-
-
 def test_profile_pass_fits_a_face_the_frontal_pass_missed(packaged_model):
     """person03/48 (Kinect v2, mouth wide open, the head turning): the frontal pass's two
     hypotheses lie 30-50 px from the nose and fail; the profile pass's candidates find it, and
@@ -238,6 +185,7 @@ def test_checks_refuse_a_face_placed_beside_the_face(procedural_model, synthetic
     from pointface.fitting.icp import coarse_align
     from pointface.fitting.problem import FitProblem
     from pointface.fitting.quality import assess
+    from pointface.pose import Pose
 
     scan, _ = synthetic_scan
     found = localise(DepthMap(check_depth_map(scan), KINECT_V1), procedural_model)
@@ -257,6 +205,7 @@ def test_checks_refuse_a_face_placed_beside_the_face(procedural_model, synthetic
 def test_nose_prominence_is_high_at_the_nose_and_low_on_the_forehead(procedural_model, synthetic_scan):
     """The measure behind the fit's nose check: is there a nose in the scan where a fit put one?"""
     from pointface.localise import nose_prominence
+    from pointface.pose import Pose
 
     scan, truth = synthetic_scan
     found = localise(DepthMap(check_depth_map(scan), KINECT_V1), procedural_model)
@@ -283,6 +232,7 @@ def test_face_turned_50_to_60_degrees_is_fitted_by_the_profile_pass(packaged_mod
     candidates miss it, the candidates prominent along a turned axis find it (on 12 of 16 such
     clean scans; the hard-simulation benchmark has the harder ones)."""
     from pointface.localise import LocaliseOptions
+    from pointface.pose import Pose
     from pointface.synth import random_pose, synthesize
 
     rng = np.random.default_rng(seed)

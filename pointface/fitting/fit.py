@@ -6,7 +6,6 @@ from dataclasses import replace
 
 import numpy as np
 
-from ..camera import backproject
 from ..depth import DepthMap
 from ..errors import InputError
 from ..localise import LocaliseOptions, face_nose_candidates, localise, nose_near
@@ -21,12 +20,7 @@ from .quality import STATUS_IMPLAUSIBLE, STATUS_NO_FACE, STATUS_OK, assess
 from .result import FitOptions, FitResult
 
 RETRY_SCORE_MARGIN = 0.1  # later hypotheses are fitted only this close to the best one's score
-NOSE_CUE_WEIGHT = 0.1  # of the scan's nose candidate as a reference point (see _fit_faces)
-# A second fit's cue (see _start_cue): how far (mm, across the line of sight) the aligned mean
-# face's nose may lie from the candidate the hypothesis started at, and how far (deg) the face
-# may be turned.
-START_CUE_RADIUS_MM = 25.0
-START_CUE_MAX_YAW_DEG = 15.0
+NOSE_CUE_WEIGHT = 0.1  # of the scan's nose candidate as a reference point (see fit_scan)
 
 
 def fit(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOptions(), *,
@@ -96,10 +90,8 @@ def fit_scan(depth: DepthMap, model: MorphableModel, options: FitOptions = FitOp
                          status=STATUS_NO_FACE, reasons=frontal.reasons,
                          **{**common, "localisation": frontal.to_dict()}), None
     result, face = next(((r, f) for r, f in attempts if r.ok), attempts[0])
-    if len(attempts) > 1:  # faces: distinct hypotheses; second fits: `_start_cue`'s
-        faces = len({id(f) for _, f in attempts})
-        result = replace(result, convergence={**result.convergence, "face_hypotheses_fitted": faces,
-                                              "second_fits": len(attempts) - faces},
+    if len(attempts) > 1:
+        result = replace(result, convergence={**result.convergence, "face_hypotheses_fitted": len(attempts)},
                          timings={**result.timings, "fit_s": time.perf_counter() - start})
     return result, face
 
@@ -109,8 +101,8 @@ def _fit_faces(found, model, options, range_mm, progress, common, start, located
     """Fit the verified faces of one localisation in turn, best first, until one is ok: a hand
     or a chair back can outscore a face in the quick alignment, the full fit's checks cannot be
     fooled as easily. Every face but the first, and all of a `fallback` localisation's (the
-    profile pass), is judged as a fallback (`assess`'s first_choice), as is a face's second fit
-    (`_start_cue`). Returns [(FitResult, face region)], one per fit tried."""
+    profile pass), is judged as a fallback (`assess`'s first_choice). Returns [(FitResult, face
+    region)]."""
     attempts = []
     for i, (hypothesis, face) in enumerate(found.faces):
         if hypothesis.score < found.faces[0][0].score - RETRY_SCORE_MARGIN:
@@ -119,71 +111,26 @@ def _fit_faces(found, model, options, range_mm, progress, common, start, located
                  "face_region_px": [*map(int, face.offset), face.shape[1], face.shape[0]]}
         # The scan's nose next to the aligned mean face's as a soft reference point: without
         # it a 20-component face slides 10-20 mm along a real face on about 1 frame in 7.
-        cues, candidates = [None], None
+        # Sessions 7 and 20 tried wider cues (a second fit cued at the hypothesis's start
+        # candidate; candidates 25 mm across the line of sight): real crops with open mouths
+        # gained, but each let a wrong hard simulated face pass (docs/architecture.md).
+        cue, candidates = None, None
         anchor = NOSE_ANCHOR if NOSE_ANCHOR in model.landmarks else "nose_tip"
         if options.landmarks_px is None and anchor in model.landmarks:
             candidates = face_nose_candidates(face)  # the nose check asks for them again
-            cues = [_nose_cue(face, model, hypothesis, candidates)]
-            if cues[0] is None:
-                cues.append(_start_cue(face, model, hypothesis, candidates))
-        for retry, cue in enumerate(cues):
-            if retry and cue is None:
-                break
-            attempt = (replace(options, landmarks_px={anchor: cue}, landmark_weight=NOSE_CUE_WEIGHT)
-                       if cue is not None else options)
-            cued = {"nose_cue": None if cue is None else ("start candidate" if retry else "near candidate")}
-            result = _fit_face(face, model, attempt, hypothesis.pose, range_mm, progress,
-                               {**common, "localisation": {**where, **cued}}, start, located_s,
-                               nose_cue=cue is not None, nose_candidates=candidates,
-                               first_choice=i == 0 and not fallback and not retry)
-            attempts.append((result, face))
-            if result.ok:
-                return attempts
+            near = nose_near(face, hypothesis.pose.apply(model.mean[[model.nose_anchor]])[0],
+                             candidates=candidates)
+            cue = near[1] if near is not None else None
+        cued = cue is not None
+        attempt = (replace(options, landmarks_px={anchor: cue},
+                           landmark_weight=NOSE_CUE_WEIGHT) if cued else options)
+        result = _fit_face(face, model, attempt, hypothesis.pose, range_mm, progress,
+                           {**common, "localisation": where}, start, located_s, nose_cue=cued,
+                           nose_candidates=candidates, first_choice=i == 0 and not fallback)
+        attempts.append((result, face))
+        if result.ok:
+            break
     return attempts
-
-
-def _nose_cue(face, model, hypothesis, candidates):
-    """The scan pixel (u, v, original-scan pixels) the fit's nose is softly drawn to: the face
-    region's most prominent nose candidate within 15 mm (`nose_near`) of the aligned mean face's
-    nose, or None. Tried and dropped in session 20: within 25 mm across the line of sight for
-    the localiser's best hypothesis (4 more real crops within 10 mm, but a hard simulated face
-    turned 43 deg, fitted right without a cue from its frontal hypothesis, was held at a wrong
-    candidate, and a later hypothesis passed 169 mm off)."""
-    near = nose_near(face, hypothesis.pose.apply(model.mean[[model.nose_anchor]])[0],
-                     candidates=candidates)
-    return near[1] if near is not None else None
-
-
-def _start_cue(face, model, hypothesis, candidates):
-    """The cue of a face's second fit, after an uncued first fit failed, or None: the pixel the
-    hypothesis started at (original-scan pixels), if the face region has a nose candidate within
-    a pixel of it (the localiser ranks the whole frame's candidates, the region has its own),
-    the alignment left the mean face's nose within START_CUE_RADIUS_MM of it across the line of
-    sight, and the aligned face is turned at most START_CUE_MAX_YAW_DEG.
-
-    A closed mean mouth sinks into an open one and leaves the aligned nose 16-20 mm below and
-    behind a real one (kinect2-faces person06/06, /15, /21, mouths wide open), beyond the 15 mm
-    within which a candidate is the first fit's cue; uncued, such fits slid 20 mm up and pitched
-    by 18 deg. Only as a second fit: as the first, the same cue drew 4 of 100 hard simulated
-    fits 1-10 mm further off (session 7 had dropped it for that). Only on a face that looks at
-    the camera: the candidate is the point that stands out most in depth, beside the nose tip on
-    a turned face (a hard simulated face so cued, its mean face turned 22 deg, was fitted 14 mm
-    off and passed; the second fits that helped started at 2-12 deg)."""
-    if abs(hypothesis.pose.rotation_deg[1]) > START_CUE_MAX_YAW_DEG:
-        return None
-    u, v = hypothesis.nose_px
-    du, dv = u - face.offset[0], v - face.offset[1]
-    if not any(abs(cu - du) <= 1 and abs(cv - dv) <= 1 for _, cu, cv in candidates):
-        return None
-    tip = hypothesis.pose.apply(model.mean[[model.nose_anchor]])[0]
-    return (u, v) if _across_mm(face, du, dv, tip) <= START_CUE_RADIUS_MM else None
-
-
-def _across_mm(face, u, v, point_mm) -> float:
-    """How far (mm) a face-region pixel lies from a camera-frame point across the line of sight:
-    the pixel back-projected at the point's depth."""
-    q = backproject(face.intrinsics, np.array([u]), np.array([v]), np.array([point_mm[2]]))[0]
-    return float(np.linalg.norm(q - point_mm))
 
 
 def _fit_face(face, model, options, pose_start, range_mm, progress, common, start, located_s,

@@ -33,9 +33,8 @@ class QualityLimits:
         inlier_mm in front of them (hair, a hand, or a face larger than the model can be)
     max_robust_residual_mm : 1.4826 x the median absolute point-to-plane residual of the inliers
     max_first_choice_residual_mm : the same limit for the localiser's best frontal hypothesis,
-        the first fit of a frame (`assess(first_choice=True)`); later hypotheses, a hypothesis's
-        second fit and the profile pass are fallbacks on a frame whose best placement failed,
-        and keep the tighter one
+        the first fit of a frame (`assess(first_choice=True)`); later hypotheses and the profile
+        pass are fallbacks on a frame whose best placement failed, and keep the tighter one
     max_face_to_smooth : the face's RMS residual over the smooth surface's (a quadric fitted to
         the same scan points); a face explains its nose, a quadric does not
     """
