@@ -146,6 +146,15 @@ def test_synth_refuses_coefficients_that_make_no_face(tmp_path, coefficients, sa
     assert out.exit_code == 2 and said in out.output and not list(tmp_path.iterdir())
 
 
+def test_synth_refuses_a_camera_that_puts_the_face_outside_the_image(tmp_path):
+    """A principal point far outside the 640x480 image: the face would be rendered off it and
+    the PNG all holes; one line naming the option, exit 2, nothing written."""
+    out = CliRunner().invoke(cli, ["synth", str(tmp_path / "s.png"), "--intrinsics", "525,525,2000,2000"])
+    assert out.exit_code == 2, out.output
+    assert "--intrinsics" in out.output and "outside the 640x480 image" in out.output
+    assert len(out.output.strip().splitlines()) == 1 and not list(tmp_path.iterdir())
+
+
 def _npz_model(path, **override):
     rng = np.random.default_rng(0)
     n = 50
