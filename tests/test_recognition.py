@@ -452,6 +452,23 @@ def test_enrol_identify_cli_end_to_end(tmp_path):
     assert out.exit_code == 0 and (tmp_path / "fits.csv").read_text().startswith("person,")
 
 
+def test_evaluate_names_an_unreadable_scan_and_goes_on(tmp_path):
+    """A broken file among a folder's frames (the real frames shipped in data/people) is named
+    on stderr as skipped and counted as unreadable, not as a frame without a face; the others
+    are evaluated."""
+    import shutil
+
+    data = Path(__file__).resolve().parents[1] / "data" / "people"
+    for person in ("person01", "person03"):
+        shutil.copytree(data / person, tmp_path / "people" / person)
+    (tmp_path / "people" / "person03" / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n not an image")
+    runner = CliRunner()
+    out = runner.invoke(cli, ["evaluate", str(tmp_path / "people"), "--enrolled", "2"])
+    assert out.exit_code == 0, out.output
+    assert "pointface: skipped" in out.stderr and "broken.png" in out.stderr
+    assert "1 unreadable" in out.stdout and "9 scans" in out.stdout
+
+
 def test_evaluate_a_folder_of_real_people(tmp_path, monkeypatch):
     """`pointface evaluate FOLDER` on real Kinect v2 frames: two people, six frames each."""
     import shutil
