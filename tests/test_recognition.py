@@ -729,3 +729,18 @@ def test_option_names_stay_names_when_a_folder_is_called_like_them(tmp_path, mon
     model_path, _, _, settings, intrinsics = Acquisition(
         model_path="default", intrinsics="kinect-v2").resolved(_GalleryNotCreated())
     assert (model_path, settings["model_path"], intrinsics) == ("default", "default", "kinect-v2")
+
+
+def test_detection_identification_rate_at_a_false_positive_rate():
+    """DIR at FPIR: the known probes named right with a score above the threshold that at most
+    that share of strangers pass; without strangers there is no threshold to set (NaN), not a
+    rate of 1."""
+    from pointface.evaluation import detection_identification_rate
+
+    known, correct = [5.0, 4.0, 3.0, 2.0], [True, True, False, True]
+    strangers = [3.5, 2.5, 1.0, 0.5]  # at FPIR 0.25 one may pass: the threshold is 2.5
+    assert detection_identification_rate(known, correct, strangers, 0.25) == 0.5  # 5 and 4
+    assert detection_identification_rate(known, correct, strangers, 0.0) == 0.5   # above 3.5
+    assert detection_identification_rate(known, correct, strangers, 1.0) == 0.75  # all pass
+    assert np.isnan(detection_identification_rate(known, correct, [], 0.05))
+    assert np.isnan(detection_identification_rate([], [], strangers, 0.05))
