@@ -1017,9 +1017,8 @@ def evaluate(folder, model_path, people, scans, hair_mm, enrolled, method, compo
     from .dataset import fit_dataset, person_frames, read_fit_table, scans_unlike_folder
     from .evaluation import enrollable_rows, fit_people, open_set_protocol, other_models
 
-    from .outputs import FIGURE, TABLE, OutputPlan
-
     from .camera import sidecar_path
+    from .outputs import FIGURE, TABLE, OutputPlan
 
     reuse = fits_path is not None and fits_path.exists()
     pairs = person_frames(folder) if folder else None

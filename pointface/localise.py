@@ -53,10 +53,10 @@ MIN_PROMINENCE_MM = 1.5
 # The localiser's frontal pass scores candidates by prominence less this many times the depth
 # noise around them (`_local_noise`), and that score is also what the MIN_PROMINENCE_MM cut and
 # the verifier's prominence bonus see (the fit's nose checks and the profile pass use plain
-# prominence): the true nose was among a frame's 10
-# candidates on 320 -> 321 of 324 real crops (the first on 53 -> 60, among the first three on
-# 203 -> 225) and on 48 -> 53 of 60 frames of an outside evaluator's simulator turned less than
-# 45 deg (two noise levels; docs/architecture.md, session 19).
+# prominence): the true nose was among a frame's 10 candidates on 320 -> 321 of 324 real crops
+# (the first on 53 -> 60, among the first three on 203 -> 225) and on 48 -> 53 of 60 frames of
+# an outside evaluator's simulator turned less than 45 deg (two noise levels;
+# docs/architecture.md, session 19).
 NOISE_PENALTY = 3.0
 TARGET_RADIUS_MM = 140.0    # scan kept around a candidate for its alignment
 TARGET_POINTS = 4000        # and thinned to about this many points

@@ -142,8 +142,8 @@ def local_pool(workers: int):
 
 
 def check_scheduler(scheduler: str) -> None:
-    """Refuse a --scheduler that is neither local:N (1 <= N <= 64) nor a host:port address,
-    before anything is started or written."""
+    """Refuse a --scheduler that is neither local:N (1 <= N <= threads.MAX_WORKERS) nor a
+    host:port address, before anything is started or written."""
     from .threads import MAX_WORKERS
 
     if scheduler.startswith("local:"):
