@@ -203,3 +203,35 @@ def test_unknown_method_and_landmark_refused(procedural_model):
         fit(face, procedural_model, FitOptions(method="simplex"))
     with pytest.raises(InputError, match="no such landmark"):
         fit(face, procedural_model, FitOptions(landmarks_px={"chin_dimple": (300, 200)}))
+
+
+def test_a_face_turned_beyond_40_deg_skips_the_level_above_the_mouth(ict_model):
+    """At 50 deg of yaw the face above the mouth shows one side: identity from it alone came out
+    worse than from the whole visible face (hard simulation, 45-60 deg: median 1.37 -> 0.85 mm).
+    Here, from near the true pose: the last level is skipped and the shape is nearer the truth
+    than with it; a frontal face keeps all three levels."""
+    from dataclasses import replace
+
+    from pointface.fitting.gauss_newton import GaussNewtonSchedule, gauss_newton_fit
+    from pointface.fitting.problem import FitProblem
+    from pointface.pose import Pose
+    from pointface.synth import random_pose
+
+    default = GaussNewtonSchedule()
+    every_level = replace(default, levels=tuple(replace(level, max_yaw_deg=None)
+                                                for level in default.levels))
+    options = FitOptions(components=20, expression=True).resolved()
+    for yaw, levels in ((-50.0, 2), (10.0, 3)):
+        rng = np.random.default_rng(0)
+        alpha = np.clip(rng.standard_normal(ict_model.n_components), -3, 3)
+        pose = random_pose(ict_model, ict_model.instance(alpha), KINECT_V1, rng, yaw_deg=(yaw, yaw),
+                           pitch_deg=(0.0, 0.0), roll_deg=(0.0, 0.0))
+        scan, _ = synthesize(ict_model, rng=rng, coefficients=alpha, pose=pose)
+        problem = FitProblem(preprocess(DepthMap(check_depth_map(scan), KINECT_V1)), ict_model,
+                             options, 100.0)
+        start = Pose((0.0, yaw + 5.0, 0.0), tuple(np.add(pose.translation_mm, (5.0, -5.0, 5.0))))
+        _, skipped, _, info = gauss_newton_fit(problem, start, default)
+        assert len(info["levels"]) == levels
+        if levels == 2:
+            _, kept, _, _ = gauss_newton_fit(problem, start, every_level)
+            assert shape_rmse(ict_model, skipped, alpha) < 0.8 * shape_rmse(ict_model, kept, alpha)
