@@ -205,23 +205,18 @@ def test_unknown_method_and_landmark_refused(procedural_model):
         fit(face, procedural_model, FitOptions(landmarks_px={"chin_dimple": (300, 200)}))
 
 
-def test_a_face_turned_beyond_40_deg_skips_the_level_above_the_mouth(ict_model):
+def test_a_face_turned_beyond_40_deg_keeps_its_fit_before_the_level_above_the_mouth(ict_model):
     """At 50 deg of yaw the face above the mouth shows one side: identity from it alone came out
     worse than from the whole visible face (hard simulation, 45-60 deg: median 1.37 -> 0.85 mm).
-    Here, from near the true pose: the last level is skipped and the shape is nearer the truth
-    than with it; a frontal face keeps all three levels."""
-    from dataclasses import replace
-
-    from pointface.fitting.gauss_newton import GaussNewtonSchedule, gauss_newton_fit
+    From near the true pose the fit before the last level is returned as well, nearer the truth
+    than the fit after it; a frontal face has none."""
+    from pointface.fitting.gauss_newton import gauss_newton_fit
     from pointface.fitting.problem import FitProblem
     from pointface.pose import Pose
     from pointface.synth import random_pose
 
-    default = GaussNewtonSchedule()
-    every_level = replace(default, levels=tuple(replace(level, max_yaw_deg=None)
-                                                for level in default.levels))
     options = FitOptions(components=20, expression=True).resolved()
-    for yaw, levels in ((-50.0, 2), (10.0, 3)):
+    for yaw in (-50.0, 10.0):
         rng = np.random.default_rng(0)
         alpha = np.clip(rng.standard_normal(ict_model.n_components), -3, 3)
         pose = random_pose(ict_model, ict_model.instance(alpha), KINECT_V1, rng, yaw_deg=(yaw, yaw),
@@ -230,8 +225,39 @@ def test_a_face_turned_beyond_40_deg_skips_the_level_above_the_mouth(ict_model):
         problem = FitProblem(preprocess(DepthMap(check_depth_map(scan), KINECT_V1)), ict_model,
                              options, 100.0)
         start = Pose((0.0, yaw + 5.0, 0.0), tuple(np.add(pose.translation_mm, (5.0, -5.0, 5.0))))
-        _, skipped, _, info = gauss_newton_fit(problem, start, default)
-        assert len(info["levels"]) == levels
-        if levels == 2:
-            _, kept, _, _ = gauss_newton_fit(problem, start, every_level)
-            assert shape_rmse(ict_model, skipped, alpha) < 0.8 * shape_rmse(ict_model, kept, alpha)
+        _, after, _, info = gauss_newton_fit(problem, start)
+        turned = info.get("before_turned_level")
+        if yaw == 10.0:
+            assert turned is None
+        else:
+            assert shape_rmse(ict_model, turned[1], alpha) < 0.8 * shape_rmse(ict_model, after, alpha)
+
+
+def test_a_turned_fit_is_kept_only_when_the_last_level_passes_too(ict_model, procedural_model):
+    """A frontal procedural head (outside ICT's span) at 1.24 m in a hard scene: no frontal
+    hypothesis fits, and the profile pass fits it turned 42 deg. After the last level that fit
+    fails the checks; the fit before it passed them 61 mm off at the nose when it was taken on
+    its own (hard simulation, procedural heads by ICT, seed 8046; session 21). It stays refused.
+    A face truly turned 48 deg passing both ways is reported with the fit before the last level."""
+    from pointface.camera import KINECT_V1
+    from pointface.synth import random_pose, random_scene
+
+    rng = np.random.default_rng(8046)  # as benchmarks/hard_sim.py's frame() draws it
+    alpha = np.clip(rng.standard_normal(procedural_model.n_components), -3, 3)
+    pose = random_pose(procedural_model, procedural_model.instance(alpha), KINECT_V1, rng,
+                       nose_depth_mm=(500.0, 1500.0), yaw_deg=(-60.0, 60.0), pitch_deg=(-20.0, 20.0),
+                       roll_deg=(-15.0, 15.0))
+    scan, _ = synthesize(procedural_model, rng=rng, coefficients=alpha, pose=pose,
+                         intrinsics=KINECT_V1, scene=random_scene(rng, "kinect-v1"))
+    result = fit(DepthMap(check_depth_map(scan), KINECT_V1), ict_model, FitOptions(components=20))
+    assert not result.ok
+
+    rng = np.random.default_rng(1)
+    alpha = np.clip(rng.standard_normal(ict_model.n_components), -3, 3)
+    pose = random_pose(ict_model, ict_model.instance(alpha), KINECT_V1, rng, yaw_deg=(48.0, 48.0),
+                       pitch_deg=(0.0, 0.0), roll_deg=(0.0, 0.0))
+    scan, _ = synthesize(ict_model, rng=rng, coefficients=alpha, pose=pose)
+    result = fit(preprocess(DepthMap(check_depth_map(scan), KINECT_V1)), ict_model,
+                 FitOptions(components=20))
+    assert result.ok and "turned beyond 40 deg" in result.convergence["identity_from"]
+    assert shape_rmse(ict_model, result.shape_coefficients, alpha) < 1.0

@@ -150,16 +150,16 @@ def _fit_face(face, model, options, pose_start, range_mm, progress, common, star
         from .gauss_newton import gauss_newton_fit
 
         pose, alpha, beta, info = gauss_newton_fit(problem, pose0, progress=progress)
+        turned = info.pop("before_turned_level", None)
         convergence = {**icp_info, **info}
     else:
         from .search import search_fit
 
         pose, alpha, evaluations = search_fit(problem, pose0, options.method, progress=progress)
-        beta = np.zeros(0)
+        beta, turned = np.zeros(0), None
         convergence = {**icp_info, "evaluations": int(sum(evaluations)),
                        "evaluations_per_phase": evaluations, "phases": list(options.phases)}
-    values = np.concatenate([[pose.scale], pose.translation_mm, pose.rotation_deg, alpha, beta])
-    if not np.all(np.isfinite(values)):  # nothing to render or check: a failed fit as it is
+    if not _finite(pose, alpha, beta):  # nothing to render or check: a failed fit as it is
         return FitResult(shape_coefficients=(), expression_coefficients=(), pose=Pose(), metrics={},
                          initial_metrics=initial, timings={"fit_s": time.perf_counter() - start,
                                                            "localise_s": located_s},
@@ -168,6 +168,21 @@ def _fit_face(face, model, options, pose_start, range_mm, progress, common, star
     metrics = problem.metrics(pose, alpha, beta)
     status, reasons, checks = assess(problem, pose, alpha, beta, icp_info["icp_fitness"], metrics,
                                      nose_candidates=nose_candidates, first_choice=first_choice)
+    if turned is not None and status == STATUS_OK and _finite(*turned):
+        # A face turned beyond 40 deg: the last level fits identity from the face above the mouth,
+        # one side of it there. The fit before that level came out nearer the truth (hard
+        # simulation, ICT faces turned 45-60 deg: median shape RMSE 1.37 -> 0.85 mm), and is kept
+        # when it passes the checks too; the last level's verdict stays: taken whenever it alone
+        # passed, a frontal head outside the model's span, fitted 42 deg turned, passed 61 mm
+        # off (session 21, docs/architecture.md).
+        t_pose, t_alpha, t_beta = turned
+        t_metrics = problem.metrics(t_pose, t_alpha, t_beta)
+        t_status, _, t_checks = assess(problem, t_pose, t_alpha, t_beta, icp_info["icp_fitness"],
+                                       t_metrics, nose_candidates=nose_candidates,
+                                       first_choice=first_choice)
+        if t_status == STATUS_OK:
+            pose, alpha, beta, metrics, checks = t_pose, t_alpha, t_beta, t_metrics, t_checks
+            convergence["identity_from"] = "the whole visible face (turned beyond 40 deg)"
     surface, surface_version = (), 0
     if status == STATUS_OK:  # what recognition compares (identity_surface.py); only of a face
         from .identity_surface import SURFACE_VERSION, identity_surface
@@ -184,6 +199,11 @@ def _fit_face(face, model, options, pose_start, range_mm, progress, common, star
         timings={"fit_s": time.perf_counter() - start, "localise_s": located_s},
         convergence=convergence, status=status, reasons=reasons, checks=checks,
         identity_surface=surface, identity_surface_version=surface_version, **common)
+
+
+def _finite(pose: Pose, alpha, beta) -> bool:
+    return bool(np.all(np.isfinite(np.concatenate([[pose.scale], pose.translation_mm,
+                                                   pose.rotation_deg, alpha, beta]))))
 
 
 def fitted_mesh(result: FitResult, model: MorphableModel) -> tuple[np.ndarray, np.ndarray]:

@@ -38,8 +38,9 @@ class Level:
         both sides)
     max_height_mm : only vertices at most this far above the nose tip (on the mean face); None: all
     min_height_mm : only vertices at least this far above the nose tip (negative: below it); None: all
-    max_yaw_deg : skip the level when the face is turned further than this from the camera; None:
-        never
+    turned_yaw_deg : when the face is turned further than this as the level starts, the fit
+        before the level is returned as well (`info["before_turned_level"]`: pose, alpha, beta)
+        for the caller to prefer; None: never
     """
 
     stride: int
@@ -48,7 +49,7 @@ class Level:
     occluder_k: float = 0.0
     max_height_mm: float | None = None
     min_height_mm: float | None = None
-    max_yaw_deg: float | None = None
+    turned_yaw_deg: float | None = None
 
 
 @dataclass(frozen=True)
@@ -61,11 +62,9 @@ class GaussNewtonSchedule:
                      # Identity again from the face above the mouth only, which expressions
                      # leave alone: real frames (kinect2-faces, expressions changing every frame)
                      # 74 -> 82 % rank-1, no ok fit 20 mm off (was 3); see BENCHMARKS.md.
-                     # Not for a face turned beyond 40 deg: its face above the mouth is then one
-                     # side of it, and identity from that alone came out worse than from the whole
-                     # visible face (hard simulation, ICT faces turned 45-60 deg: median shape
-                     # RMSE 1.37 -> 0.85 mm; real crops, turned less, unchanged; session 21).
-                     Level(1, 5.0, 4, min_height_mm=-20.0, max_yaw_deg=40.0))
+                     # A face turned beyond 40 deg shows one side above the mouth: the fit before
+                     # this level is returned too (fit.py prefers it when both pass the checks).
+                     Level(1, 5.0, 4, min_height_mm=-20.0, turned_yaw_deg=40.0))
     noise_mm: float = 1.5          # the sensor's noise: the unit in which residuals are weighed
     point_to_point_weight: float = 0.1
     max_normal_angle_deg: float = 60.0
@@ -123,8 +122,8 @@ def gauss_newton_fit(problem: FitProblem, start: Pose, schedule: GaussNewtonSche
     tip_height = model.mean[model.nose_anchor, 1]
     occluded = np.zeros(surface.shape, bool)
     for level in schedule.levels:
-        if level.max_yaw_deg is not None and abs(state.pose().rotation_deg[1]) > level.max_yaw_deg:
-            continue
+        if level.turned_yaw_deg is not None and abs(state.pose().rotation_deg[1]) > level.turned_yaw_deg:
+            info["before_turned_level"] = (state.pose(), state.alpha, state.beta)
         subset = np.arange(0, len(problem.crop), level.stride)
         if level.max_height_mm is not None:
             subset = subset[problem.mean[subset, 1] - tip_height <= level.max_height_mm]
