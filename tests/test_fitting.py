@@ -205,6 +205,18 @@ def test_unknown_method_and_landmark_refused(procedural_model):
         fit(face, procedural_model, FitOptions(landmarks_px={"chin_dimple": (300, 200)}))
 
 
+def _turned_face(model, seed, yaw_deg):
+    """(uint16 scan, true shape coefficients, true pose) of a random face alone, turned by yaw_deg."""
+    from pointface.synth import random_pose
+
+    rng = np.random.default_rng(seed)
+    alpha = np.clip(rng.standard_normal(model.n_components), -3, 3)
+    pose = random_pose(model, model.instance(alpha), KINECT_V1, rng, yaw_deg=(yaw_deg, yaw_deg),
+                       pitch_deg=(0.0, 0.0), roll_deg=(0.0, 0.0))
+    scan, _ = synthesize(model, rng=rng, coefficients=alpha, pose=pose)
+    return scan, alpha, pose
+
+
 def test_a_face_turned_beyond_40_deg_keeps_its_fit_before_the_level_above_the_mouth(ict_model):
     """At 50 deg of yaw the face above the mouth shows one side: identity from it alone came out
     worse than from the whole visible face (hard simulation, 45-60 deg: median 1.37 -> 0.85 mm).
@@ -213,15 +225,10 @@ def test_a_face_turned_beyond_40_deg_keeps_its_fit_before_the_level_above_the_mo
     from pointface.fitting.gauss_newton import gauss_newton_fit
     from pointface.fitting.problem import FitProblem
     from pointface.pose import Pose
-    from pointface.synth import random_pose
 
     options = FitOptions(components=20, expression=True).resolved()
     for yaw in (-50.0, 10.0):
-        rng = np.random.default_rng(0)
-        alpha = np.clip(rng.standard_normal(ict_model.n_components), -3, 3)
-        pose = random_pose(ict_model, ict_model.instance(alpha), KINECT_V1, rng, yaw_deg=(yaw, yaw),
-                           pitch_deg=(0.0, 0.0), roll_deg=(0.0, 0.0))
-        scan, _ = synthesize(ict_model, rng=rng, coefficients=alpha, pose=pose)
+        scan, alpha, pose = _turned_face(ict_model, 0, yaw)
         problem = FitProblem(preprocess(DepthMap(check_depth_map(scan), KINECT_V1)), ict_model,
                              options, 100.0)
         start = Pose((0.0, yaw + 5.0, 0.0), tuple(np.add(pose.translation_mm, (5.0, -5.0, 5.0))))
@@ -239,7 +246,6 @@ def test_a_turned_fit_is_kept_only_when_the_last_level_passes_too(ict_model, pro
     fails the checks; the fit before it passed them 61 mm off at the nose when it was taken on
     its own (hard simulation, procedural heads by ICT, seed 8046; session 21). It stays refused.
     A face truly turned 48 deg passing both ways is reported with the fit before the last level."""
-    from pointface.camera import KINECT_V1
     from pointface.synth import random_pose, random_scene
 
     rng = np.random.default_rng(8046)  # as benchmarks/hard_sim.py's frame() draws it
@@ -252,11 +258,7 @@ def test_a_turned_fit_is_kept_only_when_the_last_level_passes_too(ict_model, pro
     result = fit(DepthMap(check_depth_map(scan), KINECT_V1), ict_model, FitOptions(components=20))
     assert not result.ok
 
-    rng = np.random.default_rng(1)
-    alpha = np.clip(rng.standard_normal(ict_model.n_components), -3, 3)
-    pose = random_pose(ict_model, ict_model.instance(alpha), KINECT_V1, rng, yaw_deg=(48.0, 48.0),
-                       pitch_deg=(0.0, 0.0), roll_deg=(0.0, 0.0))
-    scan, _ = synthesize(ict_model, rng=rng, coefficients=alpha, pose=pose)
+    scan, alpha, _ = _turned_face(ict_model, 1, 48.0)
     result = fit(preprocess(DepthMap(check_depth_map(scan), KINECT_V1)), ict_model,
                  FitOptions(components=20))
     assert result.ok and "turned beyond 40 deg" in result.convergence["identity_from"]
