@@ -1,3 +1,5 @@
+import json
+
 import numpy as np
 import pytest
 
@@ -221,23 +223,32 @@ def test_a_face_turned_beyond_40_deg_keeps_its_fit_before_the_level_above_the_mo
     """At 50 deg of yaw the face above the mouth shows one side: identity from it alone came out
     worse than from the whole visible face (hard simulation, 45-60 deg: median 1.37 -> 0.85 mm).
     From near the true pose the fit before the last level is returned as well, nearer the truth
-    than the fit after it; a frontal face has none."""
+    than the fit after it; it passes the checks, and moved 40 mm it does not. A frontal face has
+    no such fit."""
+    from pointface.fitting.fit import _passing_fit
     from pointface.fitting.gauss_newton import gauss_newton_fit
     from pointface.fitting.problem import FitProblem
+    from pointface.localise import localise
     from pointface.pose import Pose
 
     options = FitOptions(components=20, expression=True).resolved()
-    for yaw in (-50.0, 10.0):
+
+    def fitted(yaw):
         scan, alpha, pose = _turned_face(ict_model, 0, yaw)
-        problem = FitProblem(preprocess(DepthMap(check_depth_map(scan), KINECT_V1)), ict_model,
-                             options, 100.0)
+        found = localise(preprocess(DepthMap(check_depth_map(scan), KINECT_V1)), ict_model,
+                         profiles=abs(yaw) > 45)
+        problem = FitProblem(found.face, ict_model, options, 100.0)
         start = Pose((0.0, yaw + 5.0, 0.0), tuple(np.add(pose.translation_mm, (5.0, -5.0, 5.0))))
         _, after, _, info = gauss_newton_fit(problem, start)
-        turned = info.get("before_turned_level")
-        if yaw == 10.0:
-            assert turned is None
-        else:
-            assert shape_rmse(ict_model, turned[1], alpha) < 0.8 * shape_rmse(ict_model, after, alpha)
+        return problem, alpha, after, info.get("fit_before_level")
+
+    assert fitted(10.0)[3] is None
+    problem, alpha, after, before = fitted(-50.0)
+    before_pose, before_alpha, before_beta = before
+    assert shape_rmse(ict_model, before_alpha, alpha) < 0.8 * shape_rmse(ict_model, after, alpha)
+    assert _passing_fit(problem, before, 0.9, None, True) is not None
+    moved = Pose(before_pose.rotation_deg, tuple(np.add(before_pose.translation_mm, (0.0, 40.0, 0.0))))
+    assert _passing_fit(problem, (moved, before_alpha, before_beta), 0.9, None, True) is None
 
 
 def test_a_turned_fit_is_kept_only_when_the_last_level_passes_too(ict_model, procedural_model):
@@ -261,5 +272,6 @@ def test_a_turned_fit_is_kept_only_when_the_last_level_passes_too(ict_model, pro
     scan, alpha, _ = _turned_face(ict_model, 1, 48.0)
     result = fit(preprocess(DepthMap(check_depth_map(scan), KINECT_V1)), ict_model,
                  FitOptions(components=20))
-    assert result.ok and "turned beyond 40 deg" in result.convergence["identity_from"]
+    assert result.ok and result.convergence["fit_before_last_level"] is True
     assert shape_rmse(ict_model, result.shape_coefficients, alpha) < 1.0
+    json.dumps(result.to_dict(), allow_nan=False)  # the fit before the level stays out of it

@@ -150,13 +150,13 @@ def _fit_face(face, model, options, pose_start, range_mm, progress, common, star
         from .gauss_newton import gauss_newton_fit
 
         pose, alpha, beta, info = gauss_newton_fit(problem, pose0, progress=progress)
-        turned = info.pop("before_turned_level", None)
+        before = info.pop("fit_before_level", None)
         convergence = {**icp_info, **info}
     else:
         from .search import search_fit
 
         pose, alpha, evaluations = search_fit(problem, pose0, options.method, progress=progress)
-        beta, turned = np.zeros(0), None
+        beta, before = np.zeros(0), None
         convergence = {**icp_info, "evaluations": int(sum(evaluations)),
                        "evaluations_per_phase": evaluations, "phases": list(options.phases)}
     if not _finite(pose, alpha, beta):  # nothing to render or check: a failed fit as it is
@@ -168,21 +168,17 @@ def _fit_face(face, model, options, pose_start, range_mm, progress, common, star
     metrics = problem.metrics(pose, alpha, beta)
     status, reasons, checks = assess(problem, pose, alpha, beta, icp_info["icp_fitness"], metrics,
                                      nose_candidates=nose_candidates, first_choice=first_choice)
-    if turned is not None and status == STATUS_OK and _finite(*turned):
+    if status == STATUS_OK:
         # A face turned beyond 40 deg: the last level fits identity from the face above the mouth,
         # one side of it there. The fit before that level came out nearer the truth (hard
-        # simulation, ICT faces turned 45-60 deg: median shape RMSE 1.37 -> 0.85 mm), and is kept
-        # when it passes the checks too; the last level's verdict stays: taken whenever it alone
-        # passed, a frontal head outside the model's span, fitted 42 deg turned, passed 61 mm
+        # simulation, ICT faces turned 45-60 deg: median shape RMSE 1.37 -> 0.85 mm), and is
+        # reported when the final fit passes the checks too: judged on its own (the level
+        # skipped), a frontal head outside the model's span, fitted 42 deg turned, passed 61 mm
         # off (session 21, docs/architecture.md).
-        t_pose, t_alpha, t_beta = turned
-        t_metrics = problem.metrics(t_pose, t_alpha, t_beta)
-        t_status, _, t_checks = assess(problem, t_pose, t_alpha, t_beta, icp_info["icp_fitness"],
-                                       t_metrics, nose_candidates=nose_candidates,
-                                       first_choice=first_choice)
-        if t_status == STATUS_OK:
-            pose, alpha, beta, metrics, checks = t_pose, t_alpha, t_beta, t_metrics, t_checks
-            convergence["identity_from"] = "the whole visible face (turned beyond 40 deg)"
+        kept = _passing_fit(problem, before, icp_info["icp_fitness"], nose_candidates, first_choice)
+        if kept is not None:
+            pose, alpha, beta, metrics, checks = kept
+            convergence["fit_before_last_level"] = True
     surface, surface_version = (), 0
     if status == STATUS_OK:  # what recognition compares (identity_surface.py); only of a face
         from .identity_surface import SURFACE_VERSION, identity_surface
@@ -201,7 +197,19 @@ def _fit_face(face, model, options, pose_start, range_mm, progress, common, star
         identity_surface=surface, identity_surface_version=surface_version, **common)
 
 
+def _passing_fit(problem, fit, icp_fitness, nose_candidates, first_choice):
+    """(pose, alpha, beta, metrics, checks) of a fit (pose, alpha, beta) that passes the checks,
+    or None (also for None)."""
+    if fit is None or not _finite(*fit):
+        return None
+    metrics = problem.metrics(*fit)
+    status, _, checks = assess(problem, *fit, icp_fitness, metrics, nose_candidates=nose_candidates,
+                               first_choice=first_choice)
+    return (*fit, metrics, checks) if status == STATUS_OK else None
+
+
 def _finite(pose: Pose, alpha, beta) -> bool:
+    """Every pose value and coefficient finite."""
     return bool(np.all(np.isfinite(np.concatenate([[pose.scale], pose.translation_mm,
                                                    pose.rotation_deg, alpha, beta]))))
 

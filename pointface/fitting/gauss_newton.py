@@ -38,9 +38,9 @@ class Level:
         both sides)
     max_height_mm : only vertices at most this far above the nose tip (on the mean face); None: all
     min_height_mm : only vertices at least this far above the nose tip (negative: below it); None: all
-    turned_yaw_deg : when the face is turned further than this as the level starts, the fit
-        before the level is returned as well (`info["before_turned_level"]`: pose, alpha, beta)
-        for the caller to prefer; None: never
+    keep_before_yaw_deg : when the face's |yaw| (about the camera's y) exceeds this as the level
+        starts, the fit before the level is returned as well (`info["fit_before_level"]`: pose,
+        alpha, beta) for the caller to weigh; None: never (one level at most sets it)
     """
 
     stride: int
@@ -49,7 +49,7 @@ class Level:
     occluder_k: float = 0.0
     max_height_mm: float | None = None
     min_height_mm: float | None = None
-    turned_yaw_deg: float | None = None
+    keep_before_yaw_deg: float | None = None
 
 
 @dataclass(frozen=True)
@@ -64,7 +64,7 @@ class GaussNewtonSchedule:
                      # 74 -> 82 % rank-1, no ok fit 20 mm off (was 3); see BENCHMARKS.md.
                      # A face turned beyond 40 deg shows one side above the mouth: the fit before
                      # this level is returned too (fit.py prefers it when both pass the checks).
-                     Level(1, 5.0, 4, min_height_mm=-20.0, turned_yaw_deg=40.0))
+                     Level(1, 5.0, 4, min_height_mm=-20.0, keep_before_yaw_deg=40.0))
     noise_mm: float = 1.5          # the sensor's noise: the unit in which residuals are weighed
     point_to_point_weight: float = 0.1
     max_normal_angle_deg: float = 60.0
@@ -122,8 +122,10 @@ def gauss_newton_fit(problem: FitProblem, start: Pose, schedule: GaussNewtonSche
     tip_height = model.mean[model.nose_anchor, 1]
     occluded = np.zeros(surface.shape, bool)
     for level in schedule.levels:
-        if level.turned_yaw_deg is not None and abs(state.pose().rotation_deg[1]) > level.turned_yaw_deg:
-            info["before_turned_level"] = (state.pose(), state.alpha, state.beta)
+        if level.keep_before_yaw_deg is not None:
+            pose = state.pose()
+            if abs(pose.rotation_deg[1]) > level.keep_before_yaw_deg:
+                info["fit_before_level"] = (pose, state.alpha, state.beta)
         subset = np.arange(0, len(problem.crop), level.stride)
         if level.max_height_mm is not None:
             subset = subset[problem.mean[subset, 1] - tip_height <= level.max_height_mm]
