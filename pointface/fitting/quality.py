@@ -68,6 +68,7 @@ class QualityLimits:
     max_tilt_deg: float = 50.0      # pitch and roll
     max_yaw_deg: float = 80.0
     min_nose_prominence_mm: float = 12.0
+    unoccluded_nose_radius_mm: float = 10.0  # the nose found once the occluders are left out
     max_abs_coefficient: float = 10.0  # real faces beyond a 20-identity ICT subset reach 6-9 (kinect2-faces)
 
 
@@ -124,6 +125,19 @@ def _inner_face_residuals(problem, pose: Pose, alpha, beta):
     ok, p, n = problem.surface.lookup(x[visible])
     r = np.sum(n * (x[visible] - p), axis=1)
     return r[ok], p[ok], int(visible.sum())
+
+
+def _unoccluded_scan(problem, pose: Pose, alpha, beta, margin_mm: float):
+    """The problem's scan without the pixels that lie more than margin_mm in front of the fitted
+    face (occluders, as `assess` counts them: a hand, a fringe, glasses), or None when there
+    are none."""
+    model_depth = problem.render(pose, alpha, beta if len(beta) else None)
+    in_front = np.isfinite(model_depth) & (problem.scan_depth < model_depth - margin_mm)
+    if not in_front.any():
+        return None
+    depth = problem.scan.depth_mm.copy()
+    depth[problem.v[in_front], problem.u[in_front]] = 0.0
+    return problem.scan.with_depth(depth)
 
 
 def _smooth_surface_rms(points: np.ndarray) -> float:
@@ -218,9 +232,22 @@ def assess(problem, pose: Pose, alpha, beta, icp_fitness: float, metrics: dict,
     # near cheek is nearer the camera than its nose). Along the face's axis at every yaw, or the
     # better of the two, two real fits 80-140 mm off passed (kinect2-faces, yaw 27-34 deg).
     turned = abs(ry) >= PROFILE_YAW_DEG
-    checks["nose_prominence_mm"] = nose_prominence(problem.scan, nose,
-                                                   axis=pose.rotation[:, 2] if turned else None,
+    axis = pose.rotation[:, 2] if turned else None
+    checks["nose_prominence_mm"] = nose_prominence(problem.scan, nose, axis=axis,
                                                    candidates=None if turned else nose_candidates)
+    if checks["nose_prominence_mm"] < limits.min_nose_prominence_mm:
+        # A hand beside the nose, a fringe or glasses are nearer than it and part of its
+        # surroundings: measured with them, a nose under a hand stands out by nothing. Without
+        # the occluders the nose must lie nearer the fitted one: at 15 mm a face fitted 19 mm off
+        # under a fringe passed, 3.5 mm off in shape (hard simulation; docs/architecture.md,
+        # session 22).
+        unoccluded = _unoccluded_scan(problem, pose, alpha, beta, inlier_mm)
+        if unoccluded is not None:
+            behind = nose_prominence(unoccluded, nose, radius_mm=limits.unoccluded_nose_radius_mm,
+                                     axis=axis)
+            if behind >= limits.min_nose_prominence_mm:
+                checks["nose_prominence_mm"] = behind
+                checks["nose_behind_occluders"] = True
     if checks["nose_prominence_mm"] < limits.min_nose_prominence_mm:
         reasons.append(f"no nose in the scan where the fit put one (prominence "
                        f"{checks['nose_prominence_mm']:.0f} mm within 15 mm, a nose >= "
