@@ -219,6 +219,51 @@ def _turned_face(model, seed, yaw_deg):
     return scan, alpha, pose
 
 
+def _hard_frame(model, seed):
+    """(DepthMap, truth) of benchmarks/hard_sim.py's frame(model, seed), drawn as it draws it: a
+    random face of `model` in a hard scene (torso, wall or chair, flying pixels, occluders),
+    Kinect v2 for odd seeds."""
+    from pointface.camera import KINECT_V2
+    from pointface.synth import random_pose, random_scene
+
+    rng = np.random.default_rng(seed)
+    camera, k = ("kinect-v2", KINECT_V2) if seed % 2 else ("kinect-v1", KINECT_V1)
+    alpha = np.clip(rng.standard_normal(model.n_components), -3, 3)
+    pose = random_pose(model, model.instance(alpha), k, rng, nose_depth_mm=(500.0, 1500.0),
+                       yaw_deg=(-60.0, 60.0), pitch_deg=(-20.0, 20.0), roll_deg=(-15.0, 15.0))
+    scan, truth = synthesize(model, rng=rng, coefficients=alpha, pose=pose, intrinsics=k,
+                             scene=random_scene(rng, camera))
+    return DepthMap(check_depth_map(scan), k), truth
+
+
+def _nose_error(model, result, truth):
+    """The fitted nose tip's distance (mm) from the true one."""
+    nose = result.pose.apply(model.instance(result.shape_coefficients, result.expression_coefficients,
+                                            vertices=[model.nose_tip]))[0]
+    return float(np.linalg.norm(nose - truth["nose_tip_mm"]))
+
+
+def test_a_nose_beside_a_hand_is_looked_for_without_the_hand(ict_model):
+    """Hard simulation, seed 5055: a hand beside the nose is nearer than it and part of its
+    surroundings, so the nose check found no nose where the fit put it, 1 mm from the true one
+    (session 21: refused). Without the scan in front of the fitted face the nose is there."""
+    depth, truth = _hard_frame(ict_model, 5055)
+    result = fit(depth, ict_model, FitOptions(components=20))
+    assert result.ok, result.reasons
+    assert result.checks["nose_behind_occluders"] is True
+    assert _nose_error(ict_model, result, truth) < 3.0
+
+
+def test_a_nose_behind_occluders_must_lie_near_the_fitted_one(ict_model):
+    """Hard simulation, seed 5088 (a fringe and glasses, turned 34 deg): the fit ends 19 mm from
+    the true nose, 3.5 mm off in shape. Without the occluders a nose candidate lies 14 mm from
+    the fitted nose: within the check's 15 mm it would pass, so the nose seen behind occluders
+    must lie within 10 mm."""
+    depth, truth = _hard_frame(ict_model, 5088)
+    result = fit(depth, ict_model, FitOptions(components=20))
+    assert not result.ok or _nose_error(ict_model, result, truth) < 10.0
+
+
 def test_a_face_turned_beyond_40_deg_keeps_its_fit_before_the_level_above_the_mouth(ict_model):
     """At 50 deg of yaw the face above the mouth shows one side: identity from it alone came out
     worse than from the whole visible face (hard simulation, 45-60 deg: median 1.37 -> 0.85 mm).
@@ -257,16 +302,8 @@ def test_a_turned_fit_is_kept_only_when_the_last_level_passes_too(ict_model, pro
     fails the checks; the fit before it passed them 61 mm off at the nose when it was taken on
     its own (hard simulation, procedural heads by ICT, seed 8046; session 21). It stays refused.
     A face truly turned 48 deg passing both ways is reported with the fit before the last level."""
-    from pointface.synth import random_pose, random_scene
-
-    rng = np.random.default_rng(8046)  # as benchmarks/hard_sim.py's frame() draws it
-    alpha = np.clip(rng.standard_normal(procedural_model.n_components), -3, 3)
-    pose = random_pose(procedural_model, procedural_model.instance(alpha), KINECT_V1, rng,
-                       nose_depth_mm=(500.0, 1500.0), yaw_deg=(-60.0, 60.0), pitch_deg=(-20.0, 20.0),
-                       roll_deg=(-15.0, 15.0))
-    scan, _ = synthesize(procedural_model, rng=rng, coefficients=alpha, pose=pose,
-                         intrinsics=KINECT_V1, scene=random_scene(rng, "kinect-v1"))
-    result = fit(DepthMap(check_depth_map(scan), KINECT_V1), ict_model, FitOptions(components=20))
+    depth, _ = _hard_frame(procedural_model, 8046)
+    result = fit(depth, ict_model, FitOptions(components=20))
     assert not result.ok
 
     scan, alpha, _ = _turned_face(ict_model, 1, 48.0)
