@@ -477,7 +477,10 @@ def _print_fit(result):
                    f"({100 * c['occluded_share']:.0f} % behind something, {100 * c['inlier_share']:.0f} % "
                    f"of the rest within the inlier distance), robust "
                    f"residual {c['robust_residual_mm']:.2f} mm, face/smooth {c['face_to_smooth']:.2f}, "
-                   f"ICP fitness {c['icp_fitness']:.2f}")
+                   f"ICP fitness {c['icp_fitness']:.2f}, nose stands out "
+                   f"{c.get('nose_prominence_mm', 0.0):.0f} mm"
+                   + (" once what is in front of the face is left out"
+                      if c.get("nose_behind_occluders") else ""))
     from .fitting.quality import enrolment_refusal
 
     noisy = enrolment_refusal(result)

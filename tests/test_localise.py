@@ -141,6 +141,17 @@ def test_fallback_hypotheses_keep_the_tighter_residual_limit(ict_model):
     assert not result.ok or _nose_error_mm(ict_model, result, depth, label) < 20.0
 
 
+def test_a_nose_behind_occluders_needs_a_tight_fit(procedural_model):
+    """person06/05 with the procedural model, which does not fit real faces: the fit ends 90 mm
+    off, behind the real face, and the nose check finds no nose at its nose. Without the scan in
+    front of the fitted face (the real face, taken for an occluder) a tuft 6 mm from the fitted
+    nose stands out by 17 mm; the fit's robust residual (1.8 mm) keeps it from that second look
+    (session 22: with it, 7 such fits 16-100 mm off passed)."""
+    depth, label = _labelled_frame(SHARED / "data" / "kinect2-faces" / "person06" / "05.png")
+    result = fit(depth, procedural_model, FitOptions(components=20))
+    assert not result.ok or _nose_error_mm(procedural_model, result, depth, label) < 20.0
+
+
 def test_profile_pass_fits_a_face_the_frontal_pass_missed(packaged_model):
     """person03/48 (Kinect v2, mouth wide open, the head turning): the frontal pass's two
     hypotheses lie 30-50 px from the nose and fail; the profile pass's candidates find it, and

@@ -37,6 +37,10 @@ class QualityLimits:
         pass are fallbacks on a frame whose best placement failed, and keep the tighter one
     max_face_to_smooth : the face's RMS residual over the smooth surface's (a quadric fitted to
         the same scan points); a face explains its nose, a quadric does not
+    behind_occluders_residual_mm, unoccluded_nose_radius_mm : a fit whose nose check finds no
+        nose looks again without the scan in front of the fitted face (a hand, a fringe,
+        glasses) when its robust residual is at most the first (grown with the range); a nose
+        found then counts within the second of the fitted one (15 mm on the whole scan)
     """
 
     inlier_mm: float = 5.0
@@ -68,7 +72,8 @@ class QualityLimits:
     max_tilt_deg: float = 50.0      # pitch and roll
     max_yaw_deg: float = 80.0
     min_nose_prominence_mm: float = 12.0
-    unoccluded_nose_radius_mm: float = 10.0  # the nose found once the occluders are left out
+    behind_occluders_residual_mm: float = 1.5
+    unoccluded_nose_radius_mm: float = 10.0
     max_abs_coefficient: float = 10.0  # real faces beyond a 20-identity ICT subset reach 6-9 (kinect2-faces)
 
 
@@ -237,11 +242,16 @@ def assess(problem, pose: Pose, alpha, beta, icp_fitness: float, metrics: dict,
                                                    candidates=None if turned else nose_candidates)
     if checks["nose_prominence_mm"] < limits.min_nose_prominence_mm:
         # A hand beside the nose, a fringe or glasses are nearer than it and part of its
-        # surroundings: measured with them, a nose under a hand stands out by nothing. Without
-        # the occluders the nose must lie nearer the fitted one: at 15 mm a face fitted 19 mm off
-        # under a fringe passed, 3.5 mm off in shape (hard simulation; docs/architecture.md,
-        # session 22).
-        unoccluded = _unoccluded_scan(problem, pose, alpha, beta, inlier_mm)
+        # surroundings: measured with them, a nose under a hand stands out by nothing. What is
+        # an occluder is the fit's own say, so this second look is for tight fits only, and the
+        # nose it finds must lie nearer the fitted one: without the residual limit 7 fits of
+        # real faces by the procedural model, 16-100 mm off, passed (residuals 1.8-2.2 mm, the
+        # real face taken for an occluder in front of a face fitted behind it); at 15 mm a face
+        # fitted 19 mm off under a fringe passed (docs/architecture.md, session 22).
+        residual = checks["robust_residual_mm"]
+        unoccluded = (None if residual is None
+                      or residual > limits.behind_occluders_residual_mm * factor
+                      else _unoccluded_scan(problem, pose, alpha, beta, inlier_mm))
         if unoccluded is not None:
             behind = nose_prominence(unoccluded, nose, radius_mm=limits.unoccluded_nose_radius_mm,
                                      axis=axis)
