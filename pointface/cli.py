@@ -472,14 +472,14 @@ def _print_fit(result):
     c = result.checks
     if c.get("robust_residual_mm") is not None:
         # quality.assess's shares: the visible face with scan under it, the part with the scan
-        # well in front (occluders), the inliers among the rest
+        # well in front (occluders), the inliers among the rest; and the nose check's prominence
         click.echo(f"checks      {100 * c['partner_share']:.0f} % of the visible face on the scan "
                    f"({100 * c['occluded_share']:.0f} % behind something, {100 * c['inlier_share']:.0f} % "
                    f"of the rest within the inlier distance), robust "
                    f"residual {c['robust_residual_mm']:.2f} mm, face/smooth {c['face_to_smooth']:.2f}, "
-                   f"ICP fitness {c['icp_fitness']:.2f}, nose stands out "
-                   f"{c.get('nose_prominence_mm', 0.0):.0f} mm"
-                   + (" once what is in front of the face is left out"
+                   f"ICP fitness {c['icp_fitness']:.2f}, nose prominence "
+                   f"{c['nose_prominence_mm']:.0f} mm"
+                   + (" without what lies in front of the face"
                       if c.get("nose_behind_occluders") else ""))
     from .fitting.quality import enrolment_refusal
 

@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from pointface.camera import KINECT_V1
+from pointface.camera import KINECT_V1, KINECT_V2
 from pointface.depth import DepthMap, check_depth_map, preprocess
 from pointface.errors import InputError
 from pointface.evaluation import shape_rmse
@@ -220,10 +220,9 @@ def _turned_face(model, seed, yaw_deg):
 
 
 def _hard_frame(model, seed):
-    """(DepthMap, truth) of benchmarks/hard_sim.py's frame(model, seed), drawn as it draws it: a
-    random face of `model` in a hard scene (torso, wall or chair, flying pixels, occluders),
-    Kinect v2 for odd seeds."""
-    from pointface.camera import KINECT_V2
+    """(DepthMap, truth) of benchmarks/hard_sim.py's frame(model, seed) with its default options,
+    drawn as it draws them: a random face of `model` in a hard scene (torso, wall or chair,
+    flying pixels, occluders), Kinect v2 for odd seeds."""
     from pointface.synth import random_pose, random_scene
 
     rng = np.random.default_rng(seed)
@@ -236,7 +235,7 @@ def _hard_frame(model, seed):
     return DepthMap(check_depth_map(scan), k), truth
 
 
-def _nose_error(model, result, truth):
+def _nose_error_mm(model, result, truth):
     """The fitted nose tip's distance (mm) from the true one."""
     nose = result.pose.apply(model.instance(result.shape_coefficients, result.expression_coefficients,
                                             vertices=[model.nose_tip]))[0]
@@ -250,18 +249,21 @@ def test_a_nose_beside_a_hand_is_looked_for_without_the_hand(ict_model):
     depth, truth = _hard_frame(ict_model, 5055)
     result = fit(depth, ict_model, FitOptions(components=20))
     assert result.ok, result.reasons
-    assert result.checks["nose_behind_occluders"] is True
-    assert _nose_error(ict_model, result, truth) < 3.0
+    assert result.checks.get("nose_behind_occluders") is True
+    assert _nose_error_mm(ict_model, result, truth) < 3.0
 
 
-def test_a_nose_behind_occluders_must_lie_near_the_fitted_one(ict_model):
-    """Hard simulation, seed 5088 (a fringe and glasses, turned 34 deg): the fit ends 19 mm from
-    the true nose, 3.5 mm off in shape. Without the occluders a nose candidate lies 14 mm from
-    the fitted nose: within the check's 15 mm it would pass, so the nose seen behind occluders
-    must lie within 10 mm."""
+def test_a_face_fitted_19_mm_off_under_a_fringe_stays_refused(ict_model):
+    """Hard simulation, seed 5088 (a fringe and glasses, turned 34 deg): the best hypothesis's fit
+    ends 19 mm from the true nose, 3.5 mm off in shape, and the nose check finds no nose there.
+    Looked for without the scan in front of the fitted face, a candidate 14 mm from the fitted
+    nose stands out by 14.5 mm: with that second look at any fit and within 15 mm this fit
+    passed. Two limits keep it refused: the second look is for fits with a robust residual
+    within 1.5 mm (this one has 2.9 mm), and its nose must lie within 10 mm."""
     depth, truth = _hard_frame(ict_model, 5088)
     result = fit(depth, ict_model, FitOptions(components=20))
-    assert not result.ok or _nose_error(ict_model, result, truth) < 10.0
+    assert not result.ok
+    assert any(r.startswith("no nose in the scan") for r in result.reasons)
 
 
 def test_a_face_turned_beyond_40_deg_keeps_its_fit_before_the_level_above_the_mouth(ict_model):

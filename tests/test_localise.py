@@ -147,9 +147,15 @@ def test_a_nose_behind_occluders_needs_a_tight_fit(procedural_model):
     front of the fitted face (the real face, taken for an occluder) a tuft 6 mm from the fitted
     nose stands out by 17 mm; the fit's robust residual (1.8 mm) keeps it from that second look
     (session 22: with it, 7 such fits 16-100 mm off passed)."""
-    depth, label = _labelled_frame(SHARED / "data" / "kinect2-faces" / "person06" / "05.png")
+    from pointface.fitting.quality import QualityLimits
+
+    depth, _ = _labelled_frame(SHARED / "data" / "kinect2-faces" / "person06" / "05.png")
     result = fit(depth, procedural_model, FitOptions(components=20))
-    assert not result.ok or _nose_error_mm(procedural_model, result, depth, label) < 20.0
+    assert not result.ok
+    # What is guarded: refused by the nose check alone, the residual above the second look's limit.
+    assert [r for r in result.reasons if "no nose" in r] == list(result.reasons)
+    c = result.checks
+    assert c["robust_residual_mm"] > QualityLimits().max_residual_behind_occluders_mm * c["noise_factor"]
 
 
 def test_profile_pass_fits_a_face_the_frontal_pass_missed(packaged_model):

@@ -37,10 +37,12 @@ class QualityLimits:
         pass are fallbacks on a frame whose best placement failed, and keep the tighter one
     max_face_to_smooth : the face's RMS residual over the smooth surface's (a quadric fitted to
         the same scan points); a face explains its nose, a quadric does not
-    behind_occluders_residual_mm, unoccluded_nose_radius_mm : a fit whose nose check finds no
-        nose looks again without the scan in front of the fitted face (a hand, a fringe,
-        glasses) when its robust residual is at most the first (grown with the range); a nose
-        found then counts within the second of the fitted one (15 mm on the whole scan)
+    min_nose_prominence_mm, nose_radius_mm : a nose-tip candidate of the scan this prominent
+        must lie this close to the fitted nose tip
+    max_residual_behind_occluders_mm : when none does, a fit with a robust residual at most this
+        (grown with the range) looks again, without the scan in front of the fitted face (a
+        hand beside the nose, a fringe, glasses)
+    max_unoccluded_nose_distance_mm : the nose found by that second look must lie this close
     """
 
     inlier_mm: float = 5.0
@@ -72,8 +74,9 @@ class QualityLimits:
     max_tilt_deg: float = 50.0      # pitch and roll
     max_yaw_deg: float = 80.0
     min_nose_prominence_mm: float = 12.0
-    behind_occluders_residual_mm: float = 1.5
-    unoccluded_nose_radius_mm: float = 10.0
+    nose_radius_mm: float = 15.0
+    max_residual_behind_occluders_mm: float = 1.5
+    max_unoccluded_nose_distance_mm: float = 10.0
     max_abs_coefficient: float = 10.0  # real faces beyond a 20-identity ICT subset reach 6-9 (kinect2-faces)
 
 
@@ -133,9 +136,8 @@ def _inner_face_residuals(problem, pose: Pose, alpha, beta):
 
 
 def _unoccluded_scan(problem, pose: Pose, alpha, beta, margin_mm: float):
-    """The problem's scan without the pixels that lie more than margin_mm in front of the fitted
-    face (occluders, as `assess` counts them: a hand, a fringe, glasses), or None when there
-    are none."""
+    """The problem's scan without its pixels more than margin_mm nearer the camera than the
+    rendered fit (a hand, a fringe, glasses), or None when there are none."""
     model_depth = problem.render(pose, alpha, beta if len(beta) else None)
     in_front = np.isfinite(model_depth) & (problem.scan_depth < model_depth - margin_mm)
     if not in_front.any():
@@ -238,30 +240,34 @@ def assess(problem, pose: Pose, alpha, beta, icp_fitness: float, metrics: dict,
     # better of the two, two real fits 80-140 mm off passed (kinect2-faces, yaw 27-34 deg).
     turned = abs(ry) >= PROFILE_YAW_DEG
     axis = pose.rotation[:, 2] if turned else None
-    checks["nose_prominence_mm"] = nose_prominence(problem.scan, nose, axis=axis,
+    checks["nose_prominence_mm"] = nose_prominence(problem.scan, nose, limits.nose_radius_mm, axis,
                                                    candidates=None if turned else nose_candidates)
+    checks["nose_behind_occluders"] = False
+    looked_behind = False
     if checks["nose_prominence_mm"] < limits.min_nose_prominence_mm:
         # A hand beside the nose, a fringe or glasses are nearer than it and part of its
         # surroundings: measured with them, a nose under a hand stands out by nothing. What is
         # an occluder is the fit's own say, so this second look is for tight fits only, and the
-        # nose it finds must lie nearer the fitted one: without the residual limit 7 fits of
-        # real faces by the procedural model, 16-100 mm off, passed (residuals 1.8-2.2 mm, the
-        # real face taken for an occluder in front of a face fitted behind it); at 15 mm a face
-        # fitted 19 mm off under a fringe passed (docs/architecture.md, session 22).
+        # nose it finds must lie within 10 mm of the fitted one, not 15: without the residual
+        # limit 7 fits of real faces by the procedural model, 16-100 mm off, passed (residuals
+        # 1.8-2.2 mm, the real face taken for an occluder in front of a face fitted behind it);
+        # at 15 mm a face fitted 19 mm off under a fringe passed (docs/architecture.md, session 22).
         residual = checks["robust_residual_mm"]
         unoccluded = (None if residual is None
-                      or residual > limits.behind_occluders_residual_mm * factor
+                      or residual > limits.max_residual_behind_occluders_mm * factor
                       else _unoccluded_scan(problem, pose, alpha, beta, inlier_mm))
         if unoccluded is not None:
-            behind = nose_prominence(unoccluded, nose, radius_mm=limits.unoccluded_nose_radius_mm,
-                                     axis=axis)
+            looked_behind = True
+            behind = nose_prominence(unoccluded, nose, limits.max_unoccluded_nose_distance_mm, axis)
             if behind >= limits.min_nose_prominence_mm:
                 checks["nose_prominence_mm"] = behind
                 checks["nose_behind_occluders"] = True
     if checks["nose_prominence_mm"] < limits.min_nose_prominence_mm:
         reasons.append(f"no nose in the scan where the fit put one (prominence "
-                       f"{checks['nose_prominence_mm']:.0f} mm within 15 mm, a nose >= "
-                       f"{limits.min_nose_prominence_mm:g} mm)")
+                       f"{checks['nose_prominence_mm']:.0f} mm within {limits.nose_radius_mm:g} mm, "
+                       f"a nose >= {limits.min_nose_prominence_mm:g} mm"
+                       + (f"; nor within {limits.max_unoccluded_nose_distance_mm:g} mm without what "
+                          "lies in front of the face" if looked_behind else "") + ")")
     if checks["max_abs_coefficient"] > limits.max_abs_coefficient:
         reasons.append(f"a shape coefficient reached {checks['max_abs_coefficient']:.1f} sigma")
     return (STATUS_OK if not reasons else STATUS_IMPLAUSIBLE), tuple(reasons), checks
