@@ -62,6 +62,18 @@ def write_section(name: str, text: str) -> None:
     path.write_text(body)
 
 
+def kept_subsection(name: str, heading: str) -> str:
+    """The text of BENCHMARKS.md's section `name` from the line `heading` to the section's end
+    ("" when there is none): what a run that skips a part writes back unchanged."""
+    path = ROOT / "BENCHMARKS.md"
+    body = path.read_text() if path.exists() else ""
+    start, end = f"<!-- {name} -->", f"<!-- /{name} -->"
+    if start not in body or end not in body:
+        return ""
+    section = body[body.index(start):body.index(end)]
+    return section[section.index(heading):].rstrip() if heading in section else ""
+
+
 def _table_cell(value) -> str:
     return str(value).replace("|", "\\|")  # |yaw| inside a cell is not a column
 

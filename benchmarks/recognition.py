@@ -24,7 +24,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from common import ROOT, SHARED, machine, markdown_table, write_section  # noqa: E402
+from common import ROOT, SHARED, kept_subsection, machine, markdown_table, write_section  # noqa: E402
 
 from pointface.dataset import fit_dataset, person_frames, read_fit_table, write_fit_table  # noqa: E402
 from pointface.evaluation import enrollable_rows, enrolment_mask, fit_people, open_set_protocol  # noqa: E402
@@ -240,12 +240,14 @@ def main():
                   f"{100 * c.strangers_rejected:.1f} %, DIR at FPIR 5 % "
                   f"{100 * c['dir_at_fpir_0.05']:.1f} %.", ""]
         print("\n".join(lines[-6:]), flush=True)
+    heading = "### Identification latency: 1000 enrolled people x 7 fits, identity surfaces of 104 cells"
     if not args.skip_latency:
-        lines += ["### Identification latency: 1000 enrolled people x 7 fits, identity surfaces of "
-                  "104 cells", "",
+        lines += [heading, "",
                   "Fit excluded. Training and calibration happen once, after each enrolment; the "
                   "trained identifier is cached in the gallery as arrays (no pickle).", "",
                   markdown_table(latency()), ""]
+    else:  # the section is written whole: keep the latency table measured before
+        lines += [kept_subsection("recognition", heading)]
     write_section("recognition", "\n".join(lines))
     print("\n".join(lines))
 
