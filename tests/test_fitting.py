@@ -260,7 +260,7 @@ def test_a_face_fitted_19_mm_off_under_a_fringe_stays_refused(ict_model):
     nose stands out by 14.5 mm: with that second look at any fit and within 15 mm this fit
     passed. Two limits keep it refused: the second look is for fits with a robust residual
     within 1.5 mm (this one has 2.9 mm), and its nose must lie within 10 mm."""
-    depth, truth = _hard_frame(ict_model, 5088)
+    depth, _ = _hard_frame(ict_model, 5088)
     result = fit(depth, ict_model, FitOptions(components=20))
     assert not result.ok
     assert any(r.startswith("no nose in the scan") for r in result.reasons)
